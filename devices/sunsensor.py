@@ -4,21 +4,36 @@ Each exposure (from envsim, :class:`envsim.wire.SunSensorImage`) is processed by
 :func:`devices.sunsensor_optics.process_frame`; the result goes out as the two-frame sun
 record (SUN_SunAngles, SUN_SunIrradiance with one Counter) ``latency`` after the exposure,
 with the exposure time in sail µs. Heartbeat and SUN_Status each second.
+
+SUN_ConfigCmd sets the mode (STANDBY: no sun records; SUN; SUN_AND_FLASH), the CCD frame
+rate and the flash threshold; power-on values are SUN, 10 Hz, 10 dB (DBC). A command that
+fails its checks, is out of range, or comes while the node is SAFE changes nothing; the
+status's AckCounter/AckResult say why, and the rejection is counted.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 
 import can
 import numpy as np
 
-from devices.node import NS, DeviceNode, NodeState, Out
+from devices.node import NS, AckResult, DeviceNode, NodeState, Out
 from devices.sunsensor_optics import SunSensorDatasheet, process_frame
 
 STATUS_OFFSET_NS = 500_000_000
 HEARTBEAT_OFFSET_NS = 500_000_000  # housekeeping together, mid-frame: one lockstep round
 SNR_MAX_DB = 63.75
+CONFIG_ID = 0x0C0
+
+
+class SunMode(enum.IntEnum):
+    """SUN_ConfigCmd / SUN_Status Mode."""
+
+    STANDBY = 0
+    SUN = 1
+    SUN_AND_FLASH = 2
 
 
 class SunSensorDevice(DeviceNode):
@@ -35,6 +50,16 @@ class SunSensorDevice(DeviceNode):
         self.datasheet = datasheet if datasheet is not None else SunSensorDatasheet()
         self.records = 0
         self.last_status = ""
+        self.mode = SunMode.SUN
+        self.frame_rate_hz = 10
+        self.flash_min_snr_db = 10.0
+        self.ack_counter = 0
+        self.ack_result = AckResult.NONE
+
+    def boot(self, sim_ns: int) -> None:
+        """Power-on or reset: the configuration returns to its power-on values."""
+        super().boot(sim_ns)
+        self.mode, self.frame_rate_hz, self.flash_min_snr_db = SunMode.SUN, 10, 10.0
 
     def on_image(self, sim_ns: int, image: np.ndarray, roi_x0: int, roi_y0: int,
                  exposure_ns: int, frame_ns: int) -> list[Out]:
@@ -42,7 +67,7 @@ class SunSensorDevice(DeviceNode):
         if self.boot_sim_ns is None:
             self.boot(sim_ns)
         out: list[Out] = []
-        if self.state in (NodeState.OPERATIONAL, NodeState.SAFE):
+        if self.state in (NodeState.OPERATIONAL, NodeState.SAFE) and self.mode != SunMode.STANDBY:
             m = process_frame(image, roi_x0, roi_y0, self.datasheet, exposure_s=exposure_ns / NS)
             self.last_status = m.reason
             valid = m.valid
@@ -66,18 +91,33 @@ class SunSensorDevice(DeviceNode):
             at = sim_ns + self.latency_ns
             out += [Out(angles, at), Out(record, at)]
             self.records += 1
-        status = self.encode("SUN_Status", Mode=1, AckCounter=0, AckResult=0, FrameRate_Hz=1,
-                             FlashMinSnr_dB=0.0)
+        status = self.encode("SUN_Status", Mode=int(self.mode), AckCounter=self.ack_counter,
+                             AckResult=int(self.ack_result), FrameRate_Hz=self.frame_rate_hz,
+                             FlashMinSnr_dB=self.flash_min_snr_db)
         out += [Out(self.heartbeat(sim_ns), sim_ns + HEARTBEAT_OFFSET_NS),
                 Out(status, sim_ns + STATUS_OFFSET_NS)]
         return out
 
     def on_frame(self, msg: can.Message, sim_ns: int) -> list[Out]:
-        """Frames addressed to the sensor (NMT; its config command is accepted as is)."""
-        if msg.arbitration_id == 0x000:
-            c = self.check(msg)
-            if c is not None:
-                self.on_nmt(c, sim_ns)
+        """Frames addressed to the sensor: NMT and SUN_ConfigCmd."""
+        if msg.arbitration_id not in (0x000, CONFIG_ID):
+            return []
+        c = self.check(msg)
+        if c is None or self.on_nmt(c, sim_ns):
+            return []
+        result = c.result
+        if result is AckResult.ACCEPTED:
+            mode, rate = int(c.signals["Mode"]), int(c.signals["FrameRate_Hz"])
+            snr_db = float(c.signals["FlashMinSnr_dB"])
+            if not (0 <= mode <= 2 and 1 <= rate <= 1000 and 0.0 <= snr_db <= 63.75):
+                result = AckResult.REJECTED_RANGE
+            elif self.state is not NodeState.OPERATIONAL:
+                result = AckResult.REJECTED_STATE
+            else:
+                self.mode, self.frame_rate_hz, self.flash_min_snr_db = SunMode(mode), rate, snr_db
+        if result is not AckResult.ACCEPTED:
+            self.rejected += 1
+        self.ack_counter, self.ack_result = max(c.counter, 0), result
         return []
 
 

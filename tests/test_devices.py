@@ -114,3 +114,50 @@ def test_sun_sensor_record_from_a_rendered_exposure(alpha_deg: float, beta_deg: 
     assert irr.signals["Irradiance_Wm2"] == pytest.approx(1361.0, rel=0.01)
     assert irr.signals["ExposureTime_us"] == CLOCK.sail_ns(7 * NS) // 1000 % 2**32
     assert outs[0].at_ns == 7 * NS + dev.latency_ns
+
+
+def _sun_status(dev: SunSensorDevice, codec: Codec, sim_ns: int) -> dict[str, float]:
+    frame = np.full((32, 32), 64, dtype=np.uint16)
+    outs = dev.on_image(sim_ns, frame, 0, 0, 200_000, NS)
+    rx = codec.decode(next(o.msg for o in outs if o.msg.arbitration_id == 0x440))
+    assert rx.ok
+    return rx.signals
+
+
+def test_sun_sensor_config_command_sets_mode_rate_threshold_and_acks() -> None:
+    dev, codec = SunSensorDevice(CLOCK), fsw_codec()
+    st = _sun_status(dev, codec, 0)
+    assert (st["Mode"], st["FrameRate_Hz"], st["FlashMinSnr_dB"]) == (1, 10, 10.0)  # power-on
+    cmd = codec.encode("SUN_ConfigCmd", Mode=2, FrameRate_Hz=20, FlashMinSnr_dB=12.5)
+    dev.on_frame(cmd, NS // 2)
+    st = _sun_status(dev, codec, NS)
+    assert (st["Mode"], st["FrameRate_Hz"], st["FlashMinSnr_dB"]) == (2, 20, 12.5)
+    assert st["AckResult"] == AckResult.ACCEPTED and st["AckCounter"] == cmd.data[1] & 0xF
+    # Out of range (frame rate 0): nothing changes, the rejection is acknowledged and counted.
+    dev.on_frame(codec.encode("SUN_ConfigCmd", Mode=1, FrameRate_Hz=0, FlashMinSnr_dB=3.0),
+                 NS + 1)
+    st = _sun_status(dev, codec, 2 * NS)
+    assert st["AckResult"] == AckResult.REJECTED_RANGE and st["FrameRate_Hz"] == 20
+    assert dev.rejected == 1
+
+
+def test_sun_sensor_standby_stops_sun_records_and_safe_rejects_config() -> None:
+    dev, codec = SunSensorDevice(CLOCK), fsw_codec()
+    _sun_status(dev, codec, 0)
+    dev.on_frame(codec.encode("SUN_ConfigCmd", Mode=0, FrameRate_Hz=10, FlashMinSnr_dB=10.0), 1)
+    frame = np.full((32, 32), 64, dtype=np.uint16)
+    ids = [o.msg.arbitration_id for o in dev.on_image(NS, frame, 0, 0, 200_000, NS)]
+    assert 0x240 not in ids and 0x241 not in ids and 0x440 in ids and 0x704 in ids
+    dev.on_frame(codec.encode("NMT_NodeCmd", TargetNodeId=4, Command=3, Magic=0xA55A), NS + 1)
+    dev.on_frame(codec.encode("SUN_ConfigCmd", Mode=1, FrameRate_Hz=10, FlashMinSnr_dB=10.0),
+                 NS + 2)
+    st = _sun_status(dev, codec, 2 * NS)
+    assert st["AckResult"] == AckResult.REJECTED_STATE and st["Mode"] == 0
+    # A bad Crc is acknowledged as such.
+    bad = codec.encode("SUN_ConfigCmd", Mode=1, FrameRate_Hz=10, FlashMinSnr_dB=10.0)
+    bad.data = bytearray([bad.data[0] ^ 0x55, *bad.data[1:]])
+    dev.on_frame(bad, 2 * NS + 1)
+    assert _sun_status(dev, codec, 3 * NS)["AckResult"] == AckResult.REJECTED_CRC
+    # NMT reset: power-on configuration again.
+    dev.on_frame(codec.encode("NMT_NodeCmd", TargetNodeId=4, Command=1, Magic=0xA55A), 3 * NS + 1)
+    assert _sun_status(dev, codec, 4 * NS)["Mode"] == 1
