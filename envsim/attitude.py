@@ -57,11 +57,18 @@ class Turning(enum.IntEnum):
 def attitude_from_theta(theta_rad: float, elevation_rad: float = 0.0) -> FloatArray:
     """The attitude matrix whose normal is at in-plane angle θ and out-of-plane elevation.
 
+    θ is the angle of the normal turned away from the sun; the body's e3 (the face with
+    the sun sensor) is the opposite, sun-side normal, except edge-on, where e3 = t̂.
+
     ``elevation_rad`` tilts the normal towards +ĥ. e2 stays as close to ĥ as the normal lets it.
     """
     ce, se = _cos_sin(elevation_rad)
     ct, st = _cos_sin(theta_rad)
     n = np.array([ct * ce, st * ce, se])
+    if n[0] > 0.0:
+        # The face that carries the sensors (e3) faces the sun, as it does after turning
+        # there from edge-on: the sail's normal line is the same, so is the force.
+        n = -n
     # e2: ĥ with its part along n removed; e1 = e2 × n completes the right-handed set.
     h = np.array([0.0, 0.0, 1.0])
     e2 = h - np.dot(h, n) * n

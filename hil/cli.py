@@ -368,6 +368,42 @@ def _run(args: argparse.Namespace) -> int:
     return status
 
 
+# -- render ---------------------------------------------------------------------------------
+
+
+def _render_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario file, e.g. scenarios/demo.toml")
+    p.add_argument("--sail", required=True, metavar="I", help="sail index (0 …) or name")
+    p.add_argument("--device", required=True, metavar="NAME", help="sensor, e.g. sunsensor")
+    p.add_argument("--at", required=True, type=float, metavar="SECONDS",
+                   help="simulated time of the exposure")
+    p.add_argument("--out", default=".", metavar="DIR", help="folder for the PNG and JSON")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field (repeatable)")
+
+
+def _render(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hil.render import render, write
+    from hil.scenario import ScenarioError, load
+
+    try:
+        sc = load(args.scenario, list(args.set))
+    except ScenarioError as exc:
+        print(f"hil render: {exc}", file=sys.stderr)
+        return 2
+    try:
+        rendered, common = render(sc, args.sail, args.device, args.at)
+    except HilError as exc:
+        print(f"hil render: {exc}", file=sys.stderr)
+        return 2
+    stem = f"{common['sail']}-{args.device}-{common['sim_time_ns'] // 1_000_000_000}s"
+    for path in write(Path(args.out), stem, rendered, common):
+        print(path)
+    return 0
+
+
 # -- bridge ---------------------------------------------------------------------------------
 
 
@@ -398,6 +434,8 @@ def _bridge(args: argparse.Namespace) -> int:
 
 COMMANDS: list[Command] = [
     Command("run", "run a scenario: every process real, a run folder written", _run_args, _run),
+    Command("render", "render one sensor image of a scenario, with its truth sidecar",
+            _render_args, _render),
     Command("canbus", "host the arbiter of virtual CAN buses", _canbus_args, _canbus),
     Command("candump", "print or log the frames of a bus (candump log format)", _candump_args,
             _candump),

@@ -338,3 +338,17 @@ def test_bad_arguments_are_refused_with_the_choices() -> None:
         sim.add_sail(r_au=-1.0)
     with pytest.raises(ValueError, match="reflectivity"):
         sim.add_sail(reflectivity=1.5)
+
+
+@pytest.mark.parametrize("theta_deg", [-75.0, -35.3, 0.0, 20.0, 60.0])
+def test_a_sail_set_at_theta_faces_its_sun_sensor_to_the_sun(theta_deg: float) -> None:
+    """Set directly or reached by turning from edge-on, the sensor face (e3) is the sun side,
+    so the sun sensor sees the sun at α = −θ (tan α = d_x/d_z)."""
+    from envsim.world import SailSpec, World, WorldConfig
+
+    att = attitude_from_theta(math.radians(theta_deg))
+    assert att[0, 2] < 0.0  # e3 has a component towards the sun (−ŝ)
+    assert math.degrees(float(theta_rad(att[:, 2]))) == pytest.approx(theta_deg, abs=1e-12)
+    w = World(WorldConfig(sails=(SailSpec("s", theta_deg=theta_deg),)))
+    d = w.sun_direction_sensor(0)
+    assert math.degrees(math.atan2(d[0], d[2])) == pytest.approx(-theta_deg, abs=1e-9)

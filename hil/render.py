@@ -1,0 +1,152 @@
+"""``hil render``: one sensor image of a scenario's world, with its truth sidecar.
+
+The scenario's world is built as ``hil run`` builds it and advanced, physics only, to the
+requested time; no flight software runs, so each sail keeps the attitude the scenario
+gives it. The sensor's frame is rendered whole (not the tracking window a run reads out)
+and written as a PNG — 16-bit, raw digital numbers, where the sensor is deeper than
+8 bits — beside a JSON sidecar with what each pixel-level object should be (the truth),
+the sensor's parameters and the geometry. An 8-bit ``*-preview.png`` stretched from the
+dark level to the brightest pixel is written for eyes.
+
+Renderers are found by device name in :data:`RENDERERS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from envsim.render.sunsensor import SunSensorParams, render_full_frame, sun_angular_radius_rad
+from envsim.sim import NS_PER_S
+from envsim.world import World, WorldConfig
+from hil import HilError
+from hil.scenario import Scenario
+from hil.topology import world_config
+
+
+class RenderError(HilError):
+    """A render request that cannot be met; the message says what to type instead."""
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """One sensor image (uint16 DN, rows × columns), its bit depth and its truth."""
+
+    image: np.ndarray
+    bit_depth: int
+    truth: dict[str, Any]
+
+
+def _jsonable(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return [_jsonable(v) for v in value.tolist()]
+    if isinstance(value, np.generic):
+        return _jsonable(value.item())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # JSON has no NaN; null means "not defined for this frame"
+    return value
+
+
+def _sunsensor(world: World, i: int, rng: np.random.Generator) -> Rendered:
+    params = world.sun_params[i]
+    r_au = float(np.linalg.norm(world.sim.state.pos_m[i])) / world.sim.constants.au_m
+    d = world.sun_direction_sensor(i)
+    frame, truth = render_full_frame(d, world.irradiance_w_m2(i), sun_angular_radius_rad(r_au),
+                                     params, rng)
+    return Rendered(frame.image, params.bit_depth, {
+        "sun_direction_sensor": d,
+        "distance_au": r_au,
+        "saturated_px": frame.saturated_px,
+        "exposure_s": frame.exposure_s,
+        "sun": truth,
+        "params": params,
+    })
+
+
+RENDERERS: dict[str, Callable[[World, int, np.random.Generator], Rendered]] = {
+    "sunsensor": _sunsensor,
+}
+
+
+def render(sc: Scenario, sail: str, device: str, at_s: float) -> tuple[Rendered, dict[str, Any]]:
+    """Render ``device`` of ``sail`` (name or index) at ``at_s`` sim seconds.
+
+    Returns the image and the sidecar's common part (sail, device, time, body state).
+    """
+    names = [s["name"] for s in sc.sails]
+    if sail.isdigit() and sail not in names:
+        if int(sail) >= len(names):
+            raise RenderError(f"--sail {sail}: the scenario has {len(names)} sail(s), "
+                              f"0 … {len(names) - 1} ({', '.join(names)})")
+        sail = names[int(sail)]
+    if sail not in names:
+        raise RenderError(f"--sail {sail!r}: no such sail; expected one of {', '.join(names)} "
+                          "or an index")
+    i = names.index(sail)
+    kinds = tuple(sc.sails[i]["devices"])
+    if device not in RENDERERS:
+        raise RenderError(f"--device {device!r}: no renderer; expected one of "
+                          f"{', '.join(sorted(RENDERERS))}")
+    if device not in kinds:
+        raise RenderError(f"--device {device!r}: sail {sail!r} does not carry it (its devices: "
+                          f"{', '.join(kinds)})")
+    if not (math.isfinite(at_s) and at_s >= 0.0):
+        raise RenderError(f"--at {at_s!r}: expected sim seconds ≥ 0")
+    world = World(WorldConfig.from_dict(world_config(sc, "render", "")))
+    steps = round(at_s * NS_PER_S) // world.sim.dt_ns
+    world.sim.step(int(steps))
+    seed = int(sc.data["run"]["seed"])
+    rng = np.random.default_rng([seed, i, world.t_ns])  # one image, one stream: reproducible
+    out = RENDERERS[device](world, i, rng)
+    st = world.sim.state
+    common = {
+        "sail": sail,
+        "device": device,
+        "sim_time_ns": world.t_ns,
+        "pos_m": st.pos_m[i],
+        "vel_m_s": st.vel_m_s[i],
+        "normal_local": st.normal_local[i],
+        "seed": [seed, i, world.t_ns],
+        "note": "physics only: no flight software ran, the attitude is the scenario's",
+    }
+    return out, common
+
+
+def write(out_dir: Path, stem: str, rendered: Rendered, common: dict[str, Any]) -> list[Path]:
+    """Write ``stem``.png (16-bit if deeper than 8 bits), ``stem``-preview.png and
+    ``stem``.json into ``out_dir``; returns the paths."""
+    import cv2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    img = rendered.image
+    png = out_dir / f"{stem}.png"
+    data = img.astype(np.uint8) if rendered.bit_depth <= 8 else img.astype(np.uint16)
+    if not cv2.imwrite(str(png), data):
+        raise RenderError(f"could not write {png}")
+    lo, hi = float(np.percentile(img, 1.0)), float(img.max())
+    stretched = np.clip((img.astype(np.float64) - lo) / max(hi - lo, 1.0), 0.0, 1.0)
+    preview = out_dir / f"{stem}-preview.png"
+    cv2.imwrite(str(preview), np.round(np.sqrt(stretched) * 255.0).astype(np.uint8))
+    sidecar = out_dir / f"{stem}.json"
+    meta = {**common, "image": png.name, "preview": preview.name, "width_px": img.shape[1],
+            "height_px": img.shape[0], "dtype": str(data.dtype), "bit_depth": rendered.bit_depth,
+            "pixel_values": "raw digital numbers (DN), not scaled to the PNG's range",
+            "truth": rendered.truth}
+    sidecar.write_text(json.dumps(_jsonable(meta), indent=2) + "\n")
+    return [png, preview, sidecar]
+
+
+__all__ = ["RENDERERS", "RenderError", "Rendered", "SunSensorParams", "render", "write"]

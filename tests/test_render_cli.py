@@ -1,0 +1,49 @@
+"""``hil render``: a sensor image of a scenario, checked against independent geometry."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from hil.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMO = str(ROOT / "scenarios" / "demo.toml")
+
+
+def test_sun_sensor_image_puts_the_spot_where_tan_alpha_says(tmp_path: Path) -> None:
+    theta = -35.3
+    status = main(["render", DEMO, "--sail", "0", "--device", "sunsensor", "--at", "30",
+                   "--set", f"sail.0.theta_deg={theta}", "--out", str(tmp_path)])
+    assert status == 0
+    meta = json.loads((tmp_path / "slow-sunsensor-30s.json").read_text())
+    img = cv2.imread(str(tmp_path / meta["image"]), cv2.IMREAD_UNCHANGED)
+    assert img.dtype == np.uint16 and img.shape == (1296, 1296)  # 12-bit sensor: 16-bit PNG
+    assert meta["bit_depth"] == 12 and meta["sim_time_ns"] == 30_000_000_000
+    # Independent truth: the mask at h = 2 mm over 5.5 µm pixels, tan α = x / h, α = −θ.
+    x_expected = 647.5 + 2.0e-3 * math.tan(math.radians(-theta)) / 5.5e-6
+    assert meta["truth"]["sun"]["spot_x_px"] == pytest.approx(x_expected, abs=1e-3)
+    # The image itself: background-subtracted centroid of the bright spot.
+    bias = float(np.median(img))
+    sig = np.clip(img.astype(np.float64) - bias, 0.0, None)
+    sig[sig < 50.0] = 0.0
+    ys, xs = np.indices(sig.shape)
+    assert (sig * xs).sum() / sig.sum() == pytest.approx(x_expected, abs=0.05)
+    assert (sig * ys).sum() / sig.sum() == pytest.approx(647.5, abs=0.05)
+    assert (tmp_path / meta["preview"]).exists()
+
+
+@pytest.mark.parametrize(("args", "words"), [
+    (["--sail", "7", "--device", "sunsensor"], "0 … 1"),
+    (["--sail", "nobody", "--device", "sunsensor"], "no such sail"),
+    (["--sail", "0", "--device", "radar"], "no renderer"),
+])
+def test_bad_requests_exit_2_with_a_message(args: list[str], words: str, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["render", DEMO, *args, "--at", "1", "--out", str(tmp_path)]) == 2
+    assert words in capsys.readouterr().err
