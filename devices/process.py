@@ -184,4 +184,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         token.undeclare()
         for s in subs:
             s.undeclare()
+    # One line for the bench's summary: what this device refused, by kind.
+    print("STATS " + json.dumps({"malformed_payloads": dev.malformed,
+                                 "e2e_errors": dev.logic.e2e_errors,
+                                 "rejected": dev.logic.rejected}), flush=True)
     return 0

@@ -323,6 +323,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         token.undeclare()
         for sub in subs:
             sub.undeclare()
+    # One line for the bench's summary: what this process refused (malformed payloads).
+    print("STATS " + json.dumps({"malformed_payloads": box.malformed}), flush=True)
     return 0
 
 

@@ -19,6 +19,7 @@ Order of events:
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import csv
 import json
@@ -63,10 +64,12 @@ class Events:
     def __init__(self, path: Path) -> None:
         self._f = path.open("a", buffering=1)
         self._lock = threading.Lock()
+        self.counts: collections.Counter[str] = collections.Counter()
 
     def __call__(self, kind: str, **fields: Any) -> None:
         rec = {"event": kind, "wall_time": round(time.time(), 6), **fields}
         with self._lock:
+            self.counts[kind] += 1
             self._f.write(json.dumps(rec, sort_keys=True) + "\n")
             self._f.flush()
 
@@ -198,6 +201,22 @@ class Launcher:
             except subprocess.TimeoutExpired:
                 _signal(self.arbiter.pid, signal.SIGKILL)
                 self.arbiter.wait()
+
+
+def _process_stats(log: Path) -> dict[str, Any]:
+    """The counters a process printed as its last ``STATS {json}`` line (none if it died)."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return {}
+    for line in reversed(lines):
+        if line.startswith("STATS "):
+            try:
+                d = json.loads(line[6:])
+            except json.JSONDecodeError:
+                return {}
+            return d if isinstance(d, dict) else {}
+    return {}
 
 
 def _signal(pid: int, sig: int) -> None:
@@ -609,6 +628,8 @@ class Run(Launcher):
 
         stats_by_bus = self._bus_stats()
         final = self._final_bodies()
+        process_stats = {c.proc.name: _process_stats(self.out / "logs" / f"{c.proc.name}.log")
+                         for c in self.children}
         summary: dict[str, Any] = {
             "scenario": self.sc.source,
             "overrides": self.sc.overrides,
@@ -622,7 +643,11 @@ class Run(Launcher):
             "frames": st.frames if st else 0,
             "missed_deadlines": st.missed_deadlines if st else 0,
             "processes": [{"name": c.proc.name, "pid": c.popen.pid, "role": c.proc.role,
-                           "exit_code": c.exit_code} for c in self.children],
+                           "exit_code": c.exit_code, **process_stats[c.proc.name]}
+                          for c in self.children],
+            # refused by the processes, and by the bench's own recorder
+            "malformed_payloads": self.events.counts["malformed"] + sum(
+                int(v.get("malformed_payloads") or 0) for v in process_stats.values()),
             "buses": {name: {"frames": self.recorder.frames.get(name, 0),
                              **stats_by_bus.get(name, {})}
                       for name in self.recorder.sail_names},

@@ -55,6 +55,10 @@ def test_flight_software_holds_theta_and_the_run_folder_is_complete(hil_bench) -
     assert summary["outcome"] == "finished" and summary["sim_seconds"] == 160.0
     assert summary["missed_deadlines"] == 0
     assert all(p["exit_code"] == 0 for p in summary["processes"])
+    # Every process said what it refused; a clean run refused nothing.
+    assert summary["malformed_payloads"] == 0
+    assert all(p.get("malformed_payloads") == 0 for p in summary["processes"]
+               if p["role"] in ("world", "device"))
     assert summary["buses"]["sail0"]["frames"] == 160 * 12
     errs = summary["estimate_errors"]["sail0"]
     assert errs["theta_deg"]["rms"] < 0.01 and errs["sun_distance_au"]["rms"] < 5e-3
