@@ -19,15 +19,42 @@ Light to charge
   N = E · A · t · QE / E_ph electrons (A the aperture's area, t the exposure).
 - An extended source of radiance L (W/m²/sr) gives each pixel it covers
   N = L · A · Ω_px · t · QE / E_ph, with Ω_px = 1/f² sr (f in pixels) the pixel's solid
-  angle near the axis.
+  angle near the axis. The off-axis cos⁴ fall-off and vignetting are not modelled (as after
+  a flat-field correction; ≤ 11 % at the corners of the default 640 × 480, f = 1663 px).
 - The point-spread function is a Gaussian of σ = ``psf_sigma_px`` (diffraction, defocus,
   charge diffusion). Point sources are integrated exactly over each pixel (erf);
   extended scenes rendered at pixel centres are blurred with OpenCV's Gaussian filter.
 
-Noise, in the order the charge meets it (shared with the sun sensor's kernel): photon and
-dark charge Poisson, clipped at the full well; read noise N(0, σ_read); the ADC,
-round(v / gain) + bias clipped to [0, 2^bits − 1], stored as uint16. All draws come from
-the caller's ``numpy.random.Generator``: one seed, one stream, reproducible frames.
+Noise, in the order the charge meets it
+---------------------------------------
+Photon and dark charge Poisson, clipped at the full well; read noise N(0, σ_read); the ADC,
+round(v / gain) + bias clipped to [0, 2^bits − 1], stored as uint16. A pixel is counted
+saturated when its charge reached the full well or its code the ADC's top. How each pixel
+is drawn (:func:`expose`, :func:`expose_patches`), all from the caller's
+``numpy.random.Generator`` bit stream (its ``ctypes.next_uint64``: one seed, one stream,
+reproducible frames; like numpy without its lock, one Generator must not be drawn from by
+two threads at once):
+
+- **Background** (dark current + uniform stray light, the same mean λ_b in every pixel,
+  λ_b ≤ 30 e⁻): the exact distribution of the output code is computed once per frame,
+  P(DN ≤ k) = Σ_n Pois(n; λ_b) Φ(((k + ½ − bias)·gain − min(n, full well)) / σ_read), and
+  each pixel's code is drawn from it by inversion: 10 bits of a 64-bit word pick one of
+  1024 equal slices of [0, 1); a slice that lies inside one code's interval gives that code
+  (≈ 98 % of pixels), the others draw 53 more bits and search. That is exact inversion to
+  double precision, six pixels per word, ≈ 1 ns a pixel.
+- **Scene pixels** (mean λ = signal + λ_b): below λ = 10 e⁻ the Poisson count by inversion,
+  below 100 e⁻ by Hörmann's transformed rejection (PTRS, numpy's own algorithm), both exact,
+  then the read noise. From 100 e⁻ up the count plus read noise, V, is drawn as one
+  Cornish–Fisher-corrected normal: V = λ + s (z + γ(z² − 1)/6 + κ(z³ − 3z)/24 −
+  γ²(2z³ − 5z)/36), s² = λ + σ_read², with the skewness γ = λ/s³ and excess kurtosis
+  κ = λ/s⁴ of Poisson + Gaussian, which leaves a distribution error of O(λ^-3/2): against
+  the exact law of the output code the total-variation distance is < 3e-4 at 100 e⁻ (the
+  tests check this by χ² on 10⁶ draws). Read noise ≥ 1 e⁻ smooths the Poisson lattice
+  completely (its characteristic function at 2π is exp(−2π²σ²) < 3e-9), so the lattice is
+  not kept; below 1 e⁻, and where the full well may clip (λ + 10√λ ≥ full well), the count
+  is drawn (Cornish–Fisher, rounded to whole electrons), clipped, and the read noise added.
+- Normal deviates come from a 128-layer ziggurat on 32-bit halves of the words (two
+  deviates per word; x resolved to 2⁻²⁴ of its layer).
 
 Every function is pure: no I/O, no clock, no module state.
 """
@@ -35,6 +62,7 @@ Every function is pure: no I/O, no clock, no module state.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -43,16 +71,17 @@ import numpy as np
 from numba import njit
 
 from envsim import EnvsimError
-from envsim.render.sunsensor import _digitise
 
 __all__ = [
     "CameraConfigError",
     "CameraFrame",
     "CameraParams",
+    "ScenePatch",
     "add_point_sources",
     "blur",
     "body_to_camera",
     "expose",
+    "expose_patches",
     "point_electrons",
     "project",
     "radiance_electrons_per_px",
@@ -60,6 +89,15 @@ __all__ = [
 
 _jit = njit(cache=True, error_model="numpy", boundscheck=False, nogil=True)
 _IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+
+_LAMBDA_INVERSION = 10.0  # below: Poisson by inversion (one uniform)
+_LAMBDA_NORMAL = 100.0  # from here up: Cornish–Fisher normal; between: PTRS
+_TABLE_MAX_LAMBDA = 30.0  # uniform backgrounds up to this mean are drawn from their exact law
+_TABLE_MAX_CODES = 1 << 16
+_GUIDE_BITS = 10
+_GUIDE_SIZE = 1 << _GUIDE_BITS
+_PER_WORD = 6  # 6 × 10 bits of each 64-bit word
+_TAIL_SIGMAS = 13.0  # the code table spans the read noise this far (Φ(−13) = 6e-39)
 
 
 class CameraConfigError(EnvsimError, ValueError):
@@ -114,17 +152,20 @@ class CameraParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise CameraConfigError(f"CameraParams.{name} = {value!r}: expected ≥ 0")
+        for name in ("cx_px", "cy_px"):
+            if not math.isfinite(getattr(self, name)):
+                raise CameraConfigError(f"CameraParams.{name}: expected a finite number")
         if self.qe > 1.0:
             raise CameraConfigError(f"CameraParams.qe = {self.qe!r}: expected ≤ 1")
-        if not 1 <= self.bit_depth <= 16:
+        if not (isinstance(self.bit_depth, int) and 1 <= self.bit_depth <= 16):
             raise CameraConfigError(
                 f"CameraParams.bit_depth = {self.bit_depth!r}: expected 1 … 16 (uint16)")
-        if not 0 <= self.bias_dn < 2**self.bit_depth:
+        if not (isinstance(self.bias_dn, int) and 0 <= self.bias_dn < 2**self.bit_depth):
             raise CameraConfigError(
                 f"CameraParams.bias_dn = {self.bias_dn!r}: expected 0 … {2**self.bit_depth - 1}")
         r = np.asarray(self.rotation_body_from_cam, dtype=np.float64)
         if r.shape != (9,) or not np.allclose(r.reshape(3, 3) @ r.reshape(3, 3).T, np.eye(3),
-                                              atol=1e-9):
+                                              atol=1e-9) or np.linalg.det(r.reshape(3, 3)) < 0:
             raise CameraConfigError(
                 "CameraParams.rotation_body_from_cam: expected 9 numbers, a row-major rotation")
         if len(self.position_body_m) != 3 or not all(map(math.isfinite, self.position_body_m)):
@@ -173,11 +214,25 @@ class CameraParams:
 @dataclass(frozen=True, slots=True)
 class CameraFrame:
     """One exposure as read out: uint16 DN, shape (rows, columns); ``saturated_px`` counts
-    pixels that hit the full well or the ADC's top code."""
+    pixels that hit the full well or the ADC's top code. The image's pixel (0, 0) is detector
+    pixel (row ``roi_y0``, column ``roi_x0``): (0, 0) for a full frame."""
 
     image: np.ndarray
     exposure_s: float
     saturated_px: int
+    roi_x0: int = 0
+    roi_y0: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class ScenePatch:
+    """Mean signal (e⁻ per pixel, float64, rows × columns) over part of the detector; its
+    pixel (0, 0) is detector pixel (row ``y0_px``, column ``x0_px``). Outside every patch
+    the scene is dark."""
+
+    x0_px: int
+    y0_px: int
+    mean_e: np.ndarray
 
 
 def body_to_camera(points_body_m: np.ndarray, params: CameraParams) -> np.ndarray:
@@ -255,6 +310,8 @@ def add_point_sources(mean_e: np.ndarray, uv_px: np.ndarray, electrons: np.ndarr
         raise CameraConfigError(f"{uv.shape[0]} positions but {n.shape[0]} electron counts")
     if mean_e.dtype != np.float64 or mean_e.ndim != 2:
         raise CameraConfigError("mean_e must be a 2-D float64 array")
+    if not (math.isfinite(sigma_px) and sigma_px > 0.0):
+        raise CameraConfigError(f"sigma_px = {sigma_px!r}: expected > 0")
     _add_points(mean_e, np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]),
                 n, float(sigma_px))
 
@@ -267,23 +324,428 @@ def blur(mean_e: np.ndarray, sigma_px: float) -> np.ndarray:
                                        borderType=cv2.BORDER_REFLECT), dtype=np.float64)
 
 
-def expose(mean_e: np.ndarray, params: CameraParams, rng: np.random.Generator,
-           exposure_s: float | None = None, stray_e_px_s: float = 0.0) -> CameraFrame:
-    """Read out a scene: ``mean_e`` (rows × columns, mean signal e⁻ per pixel) plus dark
-    current and uniform stray light over the exposure, through the noise chain and ADC."""
+# ---------------------------------------------------------------------------------------
+# Random deviates from the Generator's bit stream
+# ---------------------------------------------------------------------------------------
+
+
+@_jit
+def _u53(next_u64: Any, state: int) -> float:
+    # 53 random bits → [0, 1), the construction of numpy's own next_double.
+    return float(np.int64(next_u64(state) >> np.uint64(11))) * (1.0 / 9007199254740992.0)
+
+
+def _ziggurat_tables() -> tuple[np.ndarray, np.ndarray]:
+    """Marsaglia & Tsang's ziggurat (2000) for f(x) = exp(−x²/2) with 128 layers, bottom up.
+
+    Layer 0 is the base strip (the rectangle under f(r) plus the tail beyond r); layer
+    i ≥ 1 is the rectangle of width x[i] between the heights f(x[i]) and f(x[i+1]). All have
+    the area v. Returns (x, f(x)), each of length 129 (x[128] = 0).
+    """
+    layers = 128
+    r, v = 3.442619855899, 9.91256303526217e-3  # their constants for 128 layers
+    x = np.empty(layers + 1)
+    x[0] = v / math.exp(-0.5 * r * r)
+    x[1] = r
+    for i in range(1, layers - 1):
+        x[i + 1] = math.sqrt(-2.0 * math.log(v / x[i] + math.exp(-0.5 * x[i] * x[i])))
+    x[layers] = 0.0
+    return x, np.exp(-0.5 * x * x)
+
+
+_ZIG_X, _ZIG_F = _ziggurat_tables()
+_ZIG_R = float(_ZIG_X[1])
+
+
+@_jit
+def _zig32(w: np.uint64, next_u64: Any, state: int) -> float:
+    """A standard normal deviate from the 32 random bits in the low half of ``w`` (7 bits
+    choose the layer, 1 the sign, 24 the abscissa); rejections draw fresh words."""
+    while True:
+        layer = np.int64(w & np.uint64(0x7F))
+        negative = (w >> np.uint64(7)) & np.uint64(1)
+        x = float(np.int64((w >> np.uint64(8)) & np.uint64(0xFFFFFF))) * (
+            1.0 / 16777216.0) * _ZIG_X[layer]
+        if x < _ZIG_X[layer + 1]:
+            return -x if negative else x
+        if layer == 0:  # the tail beyond r, by Marsaglia's exponential rejection
+            while True:
+                a = -math.log(1.0 - _u53(next_u64, state)) / _ZIG_R
+                b = -math.log(1.0 - _u53(next_u64, state))
+                if b + b > a * a:
+                    break
+            x = _ZIG_R + a
+            return -x if negative else x
+        f_lo = _ZIG_F[layer]
+        y = f_lo + _u53(next_u64, state) * (_ZIG_F[layer + 1] - f_lo)
+        if y < math.exp(-0.5 * x * x):
+            return -x if negative else x
+        w = next_u64(state)
+
+
+@_jit
+def _normal(res: np.ndarray, next_u64: Any, state: int) -> float:
+    """One standard normal deviate; ``res`` keeps the unused half of the last word
+    (res[0] the bits, res[1] = 1 when they are there)."""
+    if res[1]:
+        res[1] = 0
+        return _zig32(res[0], next_u64, state)
+    w = next_u64(state)
+    res[0] = w >> np.uint64(32)
+    res[1] = 1
+    return _zig32(w, next_u64, state)
+
+
+@_jit
+def _poisson_exact(lam: float, next_u64: Any, state: int) -> float:
+    """One Poisson(lam) deviate, exactly: inversion below λ = 10, Hörmann's transformed
+    rejection (PTRS, numpy's algorithm) above."""
+    if lam < _LAMBDA_INVERSION:
+        u = _u53(next_u64, state)
+        p = math.exp(-lam)
+        cdf = p
+        x = 0
+        while u > cdf and x < 1000:
+            x += 1
+            p *= lam / x
+            cdf += p
+        return float(x)
+    slam = math.sqrt(lam)
+    loglam = math.log(lam)
+    b = 0.931 + 2.53 * slam
+    a = -0.059 + 0.02483 * b
+    invalpha = 1.1239 + 1.1328 / (b - 3.4)
+    vr = 0.9277 - 3.6224 / (b - 2.0)
+    while True:
+        u = _u53(next_u64, state) - 0.5
+        v = _u53(next_u64, state)
+        us = 0.5 - abs(u)
+        k = math.floor((2.0 * a / us + b) * u + lam + 0.43)
+        if us >= 0.07 and v <= vr:
+            return float(k)
+        if k < 0 or (us < 0.013 and v > us):
+            continue
+        if math.log(v) + math.log(invalpha) - math.log(a / (us * us) + b) <= (
+            -lam + k * loglam - math.lgamma(k + 1.0)
+        ):
+            return float(k)
+
+
+@_jit
+def _cornish_fisher(z: float, skew: float, kurt: float) -> float:
+    """The standardised quantile of a law with this skewness and excess kurtosis at the
+    normal quantile z (Cornish–Fisher, to the order of the kurtosis)."""
+    z2 = z * z
+    return (z + skew * (z2 - 1.0) / 6.0 + kurt * z * (z2 - 3.0) / 24.0
+            - skew * skew * z * (2.0 * z2 - 5.0) / 36.0)
+
+
+@_jit
+def _pixel(lam: float, full_well: float, read_e: float, inv_gain: float, bias: float,
+           adc_max: float, res: np.ndarray, next_u64: Any, state: int) -> tuple[float, bool]:
+    """One pixel of mean charge ``lam`` e⁻ through the noise chain: (code, saturated)."""
+    if lam < _LAMBDA_NORMAL:
+        q = _poisson_exact(lam, next_u64, state) if lam > 0.0 else 0.0
+        full = q >= full_well
+        if full:
+            q = full_well
+        v = q + read_e * _normal(res, next_u64, state) if read_e > 0.0 else q
+    else:
+        sq = math.sqrt(lam)
+        if read_e >= 1.0 and lam + 10.0 * sq < full_well:
+            s2 = lam + read_e * read_e
+            s = math.sqrt(s2)
+            v = lam + s * _cornish_fisher(_normal(res, next_u64, state), lam / (s2 * s),
+                                          lam / (s2 * s2))
+            full = False
+        else:
+            q = math.floor(lam + sq * _cornish_fisher(_normal(res, next_u64, state), 1.0 / sq,
+                                                      1.0 / lam) + 0.5)
+            q = max(q, 0.0)
+            full = q >= full_well
+            if full:
+                q = full_well
+            v = q + read_e * _normal(res, next_u64, state) if read_e > 0.0 else q
+    dn = math.floor(v * inv_gain + bias + 0.5)
+    if dn < 0.0:
+        dn = 0.0
+    if dn >= adc_max:
+        dn = adc_max
+        full = True
+    return dn, full
+
+
+# ---------------------------------------------------------------------------------------
+# The exact law of a background pixel's code, and drawing from it
+# ---------------------------------------------------------------------------------------
+
+
+@_jit
+def _code_cdf(lam: float, full_well: float, read_e: float, inv_gain: float, bias: float,
+              adc_max: float) -> tuple[int, np.ndarray]:
+    """(k0, cdf): P(code ≤ k0 + i) for a pixel of mean charge ``lam`` (Poisson, clipped at
+    the full well, plus N(0, read_e²), then the ADC). Codes below k0 and above the last have
+    less than 1e-30 of probability; the last entry is 1."""
+    # Poisson terms out to where they are below 1e-30 of the total
+    n_max = int(lam + 20.0 * math.sqrt(lam) + 40.0)
+    pn = np.empty(n_max + 1)
+    p = math.exp(-lam)
+    for n in range(n_max + 1):
+        pn[n] = p
+        p *= lam / (n + 1)
+    gain = 1.0 / inv_gain
+    lo = math.floor((0.0 - _TAIL_SIGMAS * read_e) * inv_gain + bias) - 1
+    hi = math.ceil((min(n_max, full_well) + _TAIL_SIGMAS * read_e) * inv_gain + bias) + 1
+    k0 = int(max(0.0, lo))
+    k1 = int(min(adc_max, hi))
+    if k1 - k0 + 1 > _TABLE_MAX_CODES:
+        return k0, np.empty(0)
+    cdf = np.empty(k1 - k0 + 1)
+    inv_s = 1.0 / (read_e * math.sqrt(2.0)) if read_e > 0.0 else 0.0
+    for i in range(k1 - k0 + 1):
+        k = k0 + i
+        if k >= adc_max:
+            cdf[i] = 1.0
+            continue
+        x = (k + 0.5 - bias) * gain  # code ≤ k  ⟺  charge + read noise < x
+        acc = 0.0
+        for n in range(n_max + 1):
+            q = min(float(n), full_well)
+            if read_e > 0.0:
+                acc += pn[n] * 0.5 * math.erfc((q - x) * inv_s)
+            elif q < x:
+                acc += pn[n]
+        cdf[i] = min(acc, 1.0)
+    for i in range(1, cdf.size):  # guard monotonicity against rounding
+        cdf[i] = max(cdf[i], cdf[i - 1])
+    cdf[-1] = 1.0
+    return k0, cdf
+
+
+@_jit
+def _guide(cdf: np.ndarray) -> np.ndarray:
+    """For each of the 1024 slices [b/1024, (b+1)/1024) of a uniform deviate: the table
+    index every u in it inverts to, or −(first candidate + 1) when the slice straddles a
+    step of the CDF."""
+    guide = np.empty(_GUIDE_SIZE, np.int64)
+    k = 0
+    for b in range(_GUIDE_SIZE):
+        lo = b / _GUIDE_SIZE
+        hi = (b + 1) / _GUIDE_SIZE
+        while cdf[k] <= lo:
+            k += 1
+        k_hi = k
+        while cdf[k_hi] < hi:
+            k_hi += 1
+        guide[b] = k if k == k_hi else -(k + 1)
+    return guide
+
+
+@_jit
+def _fill_background(flat: np.ndarray, k0: int, cdf: np.ndarray, guide: np.ndarray,
+                     adc_max: float, next_u64: Any, state: int) -> int:
+    """Every pixel of ``flat`` drawn from the background's code law; returns the number
+    of pixels at the ADC's top code."""
+    n = flat.size
+    saturated = 0
+    top = int(adc_max)
+    m = 0
+    mask = np.uint64(_GUIDE_SIZE - 1)
+    scale = 1.0 / _GUIDE_SIZE
+    while m < n:
+        w = next_u64(state)
+        for s in range(_PER_WORD):
+            if m >= n:
+                break
+            b = np.int64((w >> np.uint64(_GUIDE_BITS * s)) & mask)
+            g = guide[b]
+            if g >= 0:
+                k = g
+            else:
+                k = -g - 1
+                u = (b + _u53(next_u64, state)) * scale
+                while cdf[k] <= u:
+                    k += 1
+            code = k0 + k
+            flat[m] = code
+            saturated += code >= top
+            m += 1
+    return saturated
+
+
+@_jit
+def _expose_kernel(image: np.ndarray, win_x0: int, win_y0: int, data: np.ndarray,
+                   meta: np.ndarray, lam_b: float, full_well: float, read_e: float,
+                   inv_gain: float, bias: float, adc_max: float, use_table: bool,
+                   next_u64: Any, state: int) -> int:
+    """The whole readout window into ``image`` (uint16); returns the saturated pixels.
+
+    ``data`` holds the patches' mean signals back to back; ``meta`` row p is patch p's
+    (column, row, width, height, offset into data), in detector pixels. Patches must not
+    overlap.
+    """
+    rows, cols = image.shape
+    flat = image.reshape(rows * cols)
+    res = np.zeros(2, np.uint64)
+    saturated = 0
+    k0 = 0
+    cdf = np.empty(0)
+    if use_table:
+        k0, cdf = _code_cdf(lam_b, full_well, read_e, inv_gain, bias, adc_max)
+        use_table = cdf.size > 0
+    if use_table:
+        saturated = _fill_background(flat, k0, cdf, _guide(cdf), adc_max, next_u64, state)
+    else:
+        for m in range(rows * cols):
+            dn, full = _pixel(lam_b, full_well, read_e, inv_gain, bias, adc_max, res,
+                              next_u64, state)
+            flat[m] = np.uint16(dn)
+            saturated += full
+    # Scene pixels: their background draw is discarded and the pixel drawn again with its
+    # whole mean (signal and dark charge are independent Poisson processes; their sum is one).
+    for p in range(meta.shape[0]):
+        px0, py0, pw, ph, off = meta[p, 0], meta[p, 1], meta[p, 2], meta[p, 3], meta[p, 4]
+        i_lo = max(py0, win_y0)
+        i_hi = min(py0 + ph, win_y0 + rows)
+        j_lo = max(px0, win_x0)
+        j_hi = min(px0 + pw, win_x0 + cols)
+        for i in range(i_lo, i_hi):
+            base = off + (i - py0) * pw - px0
+            r = i - win_y0
+            for j in range(j_lo, j_hi):
+                mean = data[base + j]
+                if mean > 0.0:
+                    c = j - win_x0
+                    if image[r, c] >= adc_max:
+                        saturated -= 1
+                    dn, full = _pixel(mean + lam_b, full_well, read_e, inv_gain, bias,
+                                      adc_max, res, next_u64, state)
+                    image[r, c] = np.uint16(dn)
+                    saturated += full
+    return saturated
+
+
+# ---------------------------------------------------------------------------------------
+# Python side
+# ---------------------------------------------------------------------------------------
+
+
+def _merged(patches: Sequence[ScenePatch]) -> list[tuple[int, int, np.ndarray]]:
+    """Patches as (x0, y0, float64 array), overlapping ones summed into their union."""
+    boxes: list[tuple[int, int, np.ndarray]] = []
+    for p in patches:
+        a = np.asarray(p.mean_e)
+        if a.ndim != 2:
+            raise CameraConfigError(
+                f"ScenePatch.mean_e has shape {a.shape}: expected (rows, columns)")
+        if a.size:
+            boxes.append((int(p.x0_px), int(p.y0_px), np.ascontiguousarray(a, np.float64)))
+    merged = True
+    while merged and len(boxes) > 1:
+        merged = False
+        for i in range(len(boxes)):
+            for k in range(i + 1, len(boxes)):
+                xa, ya, a = boxes[i]
+                xb, yb, b = boxes[k]
+                if (xa < xb + b.shape[1] and xb < xa + a.shape[1] and ya < yb + b.shape[0]
+                        and yb < ya + a.shape[0]):
+                    x0, y0 = min(xa, xb), min(ya, yb)
+                    x1 = max(xa + a.shape[1], xb + b.shape[1])
+                    y1 = max(ya + a.shape[0], yb + b.shape[0])
+                    u = np.zeros((y1 - y0, x1 - x0))
+                    u[ya - y0:ya - y0 + a.shape[0], xa - x0:xa - x0 + a.shape[1]] += a
+                    u[yb - y0:yb - y0 + b.shape[0], xb - x0:xb - x0 + b.shape[1]] += b
+                    boxes[k] = (x0, y0, u)
+                    del boxes[i]
+                    merged = True
+                    break
+            if merged:
+                break
+    return boxes
+
+
+def expose_patches(patches: Sequence[ScenePatch], params: CameraParams,
+                   rng: np.random.Generator, *,
+                   window: tuple[int, int, int, int] | None = None,
+                   exposure_s: float | None = None,
+                   stray_e_px_s: float = 0.0) -> CameraFrame:
+    """Read out a window of the detector whose scene is dark except for ``patches``.
+
+    Args:
+        patches: mean signal (e⁻ per pixel) over parts of the detector; overlapping
+            patches add; parts outside the window are not read. Negative or NaN means
+            count as zero.
+        params: the camera's true parameters.
+        rng: the only source of randomness (photon, dark and read noise).
+        window: (column, row, width, height) of the readout window in detector pixels,
+            wholly on the detector; None reads the full frame.
+        exposure_s: exposure (s) for dark current and stray light; None uses
+            ``params.exposure_s``. (The patches' signal is already for the exposure.)
+        stray_e_px_s: uniform stray light (glare) over the detector (e⁻ per pixel per s).
+
+    Returns:
+        The frame: uint16 DN of shape (height, width), its corner, the saturated count.
+    """
     t = params.exposure_s if exposure_s is None else float(exposure_s)
     if not (math.isfinite(t) and t > 0.0):
         raise CameraConfigError(f"exposure_s = {t!r}: expected > 0")
     if not (math.isfinite(stray_e_px_s) and stray_e_px_s >= 0.0):
         raise CameraConfigError(f"stray_e_px_s = {stray_e_px_s!r}: expected ≥ 0")
-    m = np.ascontiguousarray(mean_e, dtype=np.float64)
+    if window is None:
+        window = (0, 0, params.width_px, params.height_px)
+    x0, y0, w, h = (int(v) for v in window)
+    if not (w >= 1 and h >= 1 and x0 >= 0 and y0 >= 0 and x0 + w <= params.width_px
+            and y0 + h <= params.height_px):
+        raise CameraConfigError(
+            f"window = {window!r}: expected (column, row, width, height) on the "
+            f"{params.width_px} × {params.height_px} detector")
+    boxes = _merged(patches)
+    if len(boxes) == 1:
+        data = boxes[0][2].reshape(-1)
+    else:
+        data = np.concatenate([b.reshape(-1) for b in boxes]) if boxes else np.zeros(0)
+    meta = np.zeros((len(boxes), 5), np.int64)
+    offset = 0
+    for k, (bx, by, b) in enumerate(boxes):
+        meta[k] = (bx, by, b.shape[1], b.shape[0], offset)
+        offset += b.size
+    lam_b = (params.dark_current_e_s + stray_e_px_s) * t
+    use_table = lam_b <= _TABLE_MAX_LAMBDA and lam_b + _TAIL_SIGMAS * (
+        math.sqrt(lam_b) + 1.0) < params.full_well_e
+    image = np.empty((h, w), np.uint16)
+    bits = rng.bit_generator.ctypes
+    saturated = _expose_kernel(
+        image, x0, y0, data, meta, lam_b, float(params.full_well_e),
+        float(params.read_noise_e), 1.0 / params.gain_e_per_dn, float(params.bias_dn),
+        float(params.adc_max_dn), use_table, bits.next_uint64, bits.state_address,
+    )  # fmt: skip
+    return CameraFrame(image=image, exposure_s=t, saturated_px=int(saturated), roi_x0=x0,
+                       roi_y0=y0)
+
+
+def expose(mean_e: np.ndarray, params: CameraParams, rng: np.random.Generator,
+           exposure_s: float | None = None, stray_e_px_s: float = 0.0) -> CameraFrame:
+    """Read out a scene: ``mean_e`` (rows × columns, mean signal e⁻ per pixel) plus dark
+    current and uniform stray light over the exposure, through the noise chain and ADC.
+
+    The image has ``mean_e``'s shape (it need not be the detector's); see the module's
+    docstring for how each pixel is drawn.
+    """
+    m = np.asarray(mean_e)
     if m.ndim != 2:
         raise CameraConfigError(f"mean_e has shape {m.shape}: expected (rows, columns)")
-    image = np.empty(m.shape, np.uint16)
-    bits = rng.bit_generator.ctypes
-    saturated = _digitise(
-        m, (params.dark_current_e_s + stray_e_px_s) * t, float(params.full_well_e),
-        float(params.read_noise_e), 1.0 / params.gain_e_per_dn, float(params.bias_dn),
-        float(params.adc_max_dn), bits.next_uint64, bits.state_address, image,
-    )  # fmt: skip
-    return CameraFrame(image=image, exposure_s=t, saturated_px=int(saturated))
+    rows, cols = m.shape
+    # The readout is the array's own extent, whatever the detector's size.
+    shaped = params if (rows, cols) == (params.height_px, params.width_px) else _resized(
+        params, cols, rows)
+    return expose_patches([ScenePatch(0, 0, m)], shaped, rng, exposure_s=exposure_s,
+                          stray_e_px_s=stray_e_px_s)
+
+
+def _resized(params: CameraParams, width: int, height: int) -> CameraParams:
+    if not (1 <= width <= 16384 and 1 <= height <= 16384):
+        raise CameraConfigError(f"mean_e of {height} × {width}: expected 1 … 16384 a side")
+    from dataclasses import replace
+
+    return replace(params, width_px=width, height_px=height, cx_px=params.cx_px,
+                   cy_px=params.cy_px)
