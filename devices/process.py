@@ -9,14 +9,27 @@ bench's bus (``interface="hil"``) that is the frame's transmit time, as SocketCA
 SO_TXTIME. After handling a tick the device promises the bus it will send nothing more
 before the next tick (``bus.lockstep_ready``), which lets the lockstep arbiter run ahead.
 Other buses have neither feature and send at once.
+
+Devices that act on the world other than by turning (their logic has ``take_effects``:
+the stereo rig, the LEDs, the shutters) handle the world's ticks in their main loop, in bus
+order: on the tick at t they first take every frame their lockstep bus delivers before t
+(``wait_bus_time``), then tick, publish their effects and an
+:class:`envsim.wire.EffectsDone` mark for t. The world renders frame k only after every
+such mark reached the frame's start, so a command sent at any bus time before it is
+always in the picture, whatever the processes' timing.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import queue
+import select
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,6 +42,8 @@ from devices.node import NS, DeviceNode, Out, SailClockModel
 from devices.sunsensor import SunSensorDevice
 
 KINDS = ("clock", "actuator", "sunsensor")
+CATCH_UP_POLL_S = 0.0005  # a TIME event does not wake recv(): poll while catching up
+CATCH_UP_LIMIT_S = 10.0
 
 
 def make_device(kind: str, cfg: dict[str, Any]) -> DeviceNode:
@@ -52,7 +67,9 @@ class DeviceProcess:
     """Glue between one device's logic, its CAN bus and the world."""
 
     def __init__(self, kind: str, cfg: dict[str, Any], bus: can.BusABC,
-                 publish_actuation: Callable[[int, int, float], None] | None = None) -> None:
+                 publish_actuation: Callable[[int, int, float], None] | None = None,
+                 publish_effect: Callable[[bytes], None] | None = None,
+                 publish_done: Callable[[int], None] | None = None) -> None:
         self.kind = kind
         self.cfg = cfg
         self.bus = bus
@@ -60,6 +77,11 @@ class DeviceProcess:
         self.logic = make_device(kind, cfg)
         self.lock = threading.Lock()
         self.publish_actuation = publish_actuation
+        self.publish_effect = publish_effect
+        self.publish_done = publish_done
+        # Ticks handled in bus order in the main loop (see the module docstring).
+        self.synced = callable(getattr(self.logic, "take_effects", None))
+        self.catch_up_timeouts = 0
         self.malformed = 0
         self._ready = getattr(bus, "lockstep_ready", None)
         # On a lockstep bench bus, a frame's timestamp is its start of frame in sim time;
@@ -103,6 +125,38 @@ class DeviceProcess:
                 self.send(logic.on_tick(sim_ns, self.frame_ns))
             self.promise(sim_ns + self.frame_ns)
 
+    def catch_up(self, t_ns: int, limit_s: float = CATCH_UP_LIMIT_S) -> None:
+        """Take every frame a lockstep bus delivers before ``t_ns`` (other buses: none)."""
+        wait = getattr(self.bus, "wait_bus_time", None)
+        if not (self.lockstep and wait is not None and t_ns > 0):
+            return
+        give_up = time.monotonic() + limit_s
+        while not wait(t_ns, 0):
+            msg = self.bus.recv(timeout=CATCH_UP_POLL_S)
+            if msg is not None:
+                if not msg.is_error_frame:
+                    self.on_frame(msg)
+            elif time.monotonic() > give_up:
+                self.catch_up_timeouts += 1  # the bus never got there: counted, go on
+                break
+        while (msg := self.bus.recv(timeout=0)) is not None:
+            if not msg.is_error_frame:
+                self.on_frame(msg)
+
+    def on_tick_synced(self, sim_ns: int) -> None:
+        """A world frame starts, for a device with effects: catch up, tick, publish."""
+        self.catch_up(sim_ns)
+        with self.lock:
+            self.last_tick_ns = max(self.last_tick_ns, sim_ns)
+            logic: Any = self.logic
+            self.send(logic.on_tick(sim_ns, self.frame_ns))
+            for payload in logic.take_effects():
+                if self.publish_effect is not None:
+                    self.publish_effect(payload)
+            if self.publish_done is not None:
+                self.publish_done(sim_ns)
+            self.promise(sim_ns + self.frame_ns)
+
     def on_image(self, img: Any) -> None:
         """A sun-sensor exposure arrives (sun sensor)."""
         with self.lock:
@@ -129,11 +183,28 @@ class DeviceProcess:
             self.send(outs)
 
 
+def _wait_readable(bus: can.BusABC, wake_fd: int, timeout_s: float) -> None:
+    """Until the bus has a frame or the wake pipe a byte (or ``timeout_s``)."""
+    try:
+        fds = [bus.fileno(), wake_fd]
+    except NotImplementedError:  # e.g. python-can's virtual bus: poll it
+        fds, timeout_s = [wake_fd], min(timeout_s, 0.001)
+    select.select(fds, [], [], timeout_s)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m devices KIND CONFIG.json``: run one device until SIGTERM/SIGINT."""
     import zenoh
 
-    from envsim.wire import Actuation, ClockTick, SunSensorImage, clock_key, key, zenoh_config
+    from envsim.wire import (
+        Actuation,
+        ClockTick,
+        EffectsDone,
+        SunSensorImage,
+        clock_key,
+        key,
+        zenoh_config,
+    )
 
     args = list(sys.argv[1:] if argv is None else argv)
     if len(args) != 2 or args[0] not in KINDS:
@@ -147,11 +218,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     with zenoh.open(zenoh_config(connect=[cfg["endpoint"]], mode="client")) as session, \
             can.Bus(**cfg["bus"]) as bus:
         pub_act = session.declare_publisher(key(run, "act", sail, "actuator"))
+        pub_effect = session.declare_publisher(key(run, "act", sail, kind))
+        pub_done = session.declare_publisher(key(run, "act", sail, kind, "done"))
 
         def publish_actuation(frame_ns: int, turning: int, step_deg: float) -> None:
             pub_act.put(Actuation(frame_ns, turning, step_deg).pack())
 
-        dev = DeviceProcess(kind, cfg, bus, publish_actuation)
+        dev = DeviceProcess(kind, cfg, bus, publish_actuation,
+                            publish_effect=pub_effect.put,
+                            publish_done=lambda t: pub_done.put(EffectsDone(t).pack()))
+        ticks: queue.SimpleQueue[int] = queue.SimpleQueue()
+        wake_r, wake_w = os.pipe()
+        os.set_blocking(wake_r, False)
 
         def on_clock(sample: Any) -> None:
             try:
@@ -159,7 +237,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             except ValueError:
                 dev.malformed += 1
                 return
-            dev.on_tick(tick.sim_time_ns)
+            if dev.synced:  # handled by the main loop, in bus order
+                ticks.put(tick.sim_time_ns)
+                os.write(wake_w, b"\x01")
+            else:
+                dev.on_tick(tick.sim_time_ns)
 
         def on_sense(sample: Any) -> None:
             try:
@@ -170,7 +252,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             dev.on_image(img)
 
         subs = []
-        if kind in ("clock", "actuator"):
+        if kind in ("clock", "actuator") or dev.synced:
             subs.append(session.declare_subscriber(clock_key(run), on_clock))
         if kind == "sunsensor":
             subs.append(session.declare_subscriber(key(run, "sense", sail, "sunsensor"),
@@ -178,9 +260,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         dev.warm_up()  # load compiled kernels now, not in the first frame
         token = session.liveliness().declare_token(key(run, "proc", cfg["name"]))
         while not stop.is_set():
-            msg = bus.recv(timeout=0.2)
-            if msg is not None and not msg.is_error_frame:
-                dev.on_frame(msg)
+            if not dev.synced:
+                msg = bus.recv(timeout=0.2)
+                if msg is not None and not msg.is_error_frame:
+                    dev.on_frame(msg)
+                continue
+            msg = bus.recv(timeout=0)
+            if msg is not None:
+                if not msg.is_error_frame:
+                    dev.on_frame(msg)
+                continue
+            _wait_readable(bus, wake_r, 0.2)
+            with contextlib.suppress(BlockingIOError):
+                os.read(wake_r, 4096)
+            while True:
+                try:
+                    t = ticks.get_nowait()
+                except queue.Empty:
+                    break
+                dev.on_tick_synced(t)
         token.undeclare()
         for s in subs:
             s.undeclare()

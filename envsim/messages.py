@@ -11,6 +11,8 @@ Keys (all under ``ants/<run>/``, see :func:`envsim.wire.key`)::
     clock                      ClockTick       world → all    lockstep "now"
     sense/<sail>/sunsensor     SunSensorImage  world → the sail's sun-sensor device
     act/<sail>/actuator        Actuation       actuator → world: the turning of a frame
+    act/<sail>/<device>        (per device)    other effects on the world (rig pose, LEDs…)
+    act/<sail>/<device>/done   EffectsDone     that device's effects are complete up to t
     truth                      Truth           world → recorder: every body, every frame
     world/status               WorldStatus     world → launcher: progress, missed deadlines
     ctl/start                  (empty)         launcher → world: every process is up
@@ -110,6 +112,36 @@ class Actuation:
         if not 0 <= turning <= 4 or not 0.0 <= step <= 180.0:
             raise WireFormatError(f"Actuation: turning {turning}, step {step}° out of range")
         return cls(t, turning, step)
+
+
+@dataclass(frozen=True)
+class EffectsDone:
+    """A device has published all it does to the world before ``sim_time_ns``.
+
+    Devices that act on the world other than by turning (the stereo rig's pose, the LEDs'
+    flashes, the shutters' patterns) publish their effects on ``act/<sail>/<device>``, then
+    this mark on ``act/<sail>/<device>/done`` once their bus has delivered every frame
+    before that time (lockstep): in lockstep the world renders frame k only after each such
+    device's mark reached the frame's start, so what it renders does not depend on timing.
+    """
+
+    KIND: ClassVar[int] = 0x24
+    VERSION: ClassVar[int] = 1
+    _S: ClassVar[struct.Struct] = struct.Struct("<BBq")
+
+    sim_time_ns: int
+
+    def pack(self) -> bytes:
+        """Encode (10 bytes)."""
+        return self._S.pack(self.KIND, self.VERSION, self.sim_time_ns)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> EffectsDone:
+        """Decode :meth:`pack`'s bytes."""
+        _check_header(payload, cls.KIND, cls.VERSION, "EffectsDone")
+        if len(payload) != cls._S.size:
+            raise WireFormatError(f"EffectsDone is {cls._S.size} bytes, got {len(payload)}")
+        return cls(cls._S.unpack(payload)[2])
 
 
 class _JsonMessage:

@@ -213,9 +213,10 @@ class ClockTick:
 from envsim.messages import (  # noqa: E402
     Actuation,
     BodyTruth,
+    EffectsDone,
     SunSensorImage,
     Truth,
     WorldStatus,
 )
 
-__all__ += ["Actuation", "BodyTruth", "SunSensorImage", "Truth", "WorldStatus"]
+__all__ += ["Actuation", "BodyTruth", "EffectsDone", "SunSensorImage", "Truth", "WorldStatus"]

@@ -21,7 +21,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +30,14 @@ import numpy as np
 
 from envsim import EnvsimError
 from envsim.attitude import Turning, cone_angle_rad, theta_rad
-from envsim.messages import Actuation, BodyTruth, SunSensorImage, Truth, WorldStatus
+from envsim.messages import (
+    Actuation,
+    BodyTruth,
+    EffectsDone,
+    SunSensorImage,
+    Truth,
+    WorldStatus,
+)
 from envsim.physics import drag_lift_components, light_accel, light_coefficients
 from envsim.render.sunsensor import (
     SunSensorParams,
@@ -171,6 +178,18 @@ class World:
         )
         return msg, truth
 
+    def apply_effect(self, sail: str, kind: str, payload: bytes) -> bool:
+        """A device's effect on the world (rig pose, LED emission…); False if malformed or
+        from no such sail or device."""
+        handler = EFFECT_DEVICES.get(kind)
+        if handler is None or sail not in self.names[:len(self.cfg.sails)]:
+            return False
+        try:
+            handler(self, self.names.index(sail), payload)
+        except ValueError:  # WireFormatError and range errors of the message
+            return False
+        return True
+
     def actuate(self, i: int, turning: int, step_deg: float) -> None:
         """Record the turning sail i's actuator executes this frame (applied by step)."""
         self.turnings[i] = turning
@@ -216,13 +235,21 @@ class World:
         self.frames += 1
 
 
+# Devices that act on the world other than by turning: kind → what the world does with one
+# of their effect messages (see envsim.messages.EffectsDone for the protocol).
+EFFECT_DEVICES: dict[str, Callable[[World, int, bytes], None]] = {}
+
+
 # -- process ---------------------------------------------------------------------------------
 class _Mailbox:
-    """Actuations arriving from the actuators' zenoh callbacks, keyed by frame time."""
+    """What the devices send the world, from zenoh callbacks: actuations keyed by frame
+    time, other effects in arrival order, and each effect device's done mark."""
 
     def __init__(self) -> None:
         self.cond = threading.Condition()
         self.by_frame: dict[int, dict[str, Actuation]] = {}
+        self.effects: list[tuple[str, str, bytes]] = []
+        self.done: dict[tuple[str, str], int] = {}
         self.malformed = 0
         self.started = False
 
@@ -230,6 +257,20 @@ class _Mailbox:
         with self.cond:
             self.by_frame.setdefault(a.sim_time_ns, {}).setdefault(sail, a)
             self.cond.notify_all()
+
+    def put_effect(self, sail: str, kind: str, payload: bytes) -> None:
+        with self.cond:
+            self.effects.append((sail, kind, payload))
+
+    def put_done(self, sail: str, kind: str, t_ns: int) -> None:
+        with self.cond:
+            self.done[(sail, kind)] = max(t_ns, self.done.get((sail, kind), -1))
+            self.cond.notify_all()
+
+    def take_effects(self) -> list[tuple[str, str, bytes]]:
+        with self.cond:
+            out, self.effects = self.effects, []
+        return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -268,8 +309,25 @@ def main(argv: Sequence[str] | None = None) -> int:
                 box.started = True
                 box.cond.notify_all()
 
+        effect_devices = [(s.name, k) for s in cfg.sails for k in s.devices
+                          if k in EFFECT_DEVICES]
+
+        def on_effect(sample: Any) -> None:
+            parts = str(sample.key_expr).split("/")
+            payload = bytes(sample.payload)
+            if parts[-1] == "done":
+                try:
+                    box.put_done(parts[-3], parts[-2], EffectsDone.unpack(payload).sim_time_ns)
+                except ValueError:
+                    box.malformed += 1
+            else:
+                box.put_effect(parts[-2], parts[-1], payload)
+
         subs = [session.declare_subscriber(key(run, "act", "*", "actuator"), on_act),
                 session.declare_subscriber(key(run, "ctl", "start"), on_start)]
+        for kind in sorted({k for _, k in effect_devices}):
+            subs += [session.declare_subscriber(key(run, "act", "*", kind), on_effect),
+                     session.declare_subscriber(key(run, "act", "*", kind, "done"), on_effect)]
         world.warm_up()
         token = session.liveliness().declare_token(key(run, "proc", "world"))
         with box.cond:
@@ -284,6 +342,21 @@ def main(argv: Sequence[str] | None = None) -> int:
                 break
             t = world.t_ns
             pub_clock.put(ClockTick(t).pack())
+            if effect_devices and cfg.time_mode == "lockstep":
+                # What the rig, the LEDs, the shutters did before t is in this frame's
+                # picture: wait for each one's done mark (their buses got to t).
+                deadline = time.monotonic() + cfg.deadline_ms / 1000.0
+                with box.cond:
+                    while not stop.is_set() and any(box.done.get(d, -1) < t
+                                                     for d in effect_devices):
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            missed += 1
+                            break
+                        box.cond.wait(left)
+            for sail, kind, payload in box.take_effects():
+                if not world.apply_effect(sail, kind, payload):
+                    box.malformed += 1
             sun_truths = {}
             for i, s in enumerate(cfg.sails):
                 if s.name in pub_sense:
