@@ -1,8 +1,8 @@
 """The thin process around a device's logic: its bus, its zenoh session, its loop.
 
 ``python -m devices KIND CONFIG.json`` with KIND one of ``clock``, ``actuator``,
-``sunsensor``. The config (written by the bench) gives the sail, the run and zenoh
-endpoint, the python-can bus arguments, the frame length and the device's parameters.
+``sunsensor``, ``led``, ``shutter``. The config (written by the bench) gives the sail, the
+run and zenoh endpoint, the python-can bus arguments, the frame length and the device's parameters.
 
 Frames a device schedules for a later bus time carry it in ``Message.timestamp``; on the
 bench's bus (``interface="hil"``) that is the frame's transmit time, as SocketCAN's
@@ -38,10 +38,15 @@ import can
 
 from devices.actuator import ActuatorDevice
 from devices.clock import ClockDevice
+from devices.led import LedDevice
 from devices.node import NS, DeviceNode, Out, SailClockModel
+from devices.shutter import ShutterDatasheet, ShutterDevice
 from devices.sunsensor import SunSensorDevice
 
-KINDS = ("clock", "actuator", "sunsensor")
+KINDS = ("clock", "actuator", "sunsensor", "led", "shutter")
+# Devices that act on the world other than by turning; the sun sensor joins them when its
+# config says it receives flashes (its flash timing is an effect).
+EFFECT_KINDS = ("led", "shutter")
 CATCH_UP_POLL_S = 0.0005  # a TIME event does not wake recv(): poll while catching up
 CATCH_UP_LIMIT_S = 10.0
 
@@ -60,6 +65,13 @@ def make_device(kind: str, cfg: dict[str, Any]) -> DeviceNode:
     if kind == "sunsensor":
         return SunSensorDevice(clock, latency_ns=round(float(params.get("latency_ms", 10.0))
                                                        * 1e6))
+    if kind == "led":
+        return LedDevice(clock, intensity_100_w_sr=tuple(params.get("intensity_w_sr",
+                                                                    [1.0] * 8)),
+                         failed_mask=int(params.get("failed_mask", 0)))
+    if kind == "shutter":
+        sheet = {k: params[k] for k in ShutterDatasheet.__dataclass_fields__ if k in params}
+        return ShutterDevice(clock, datasheet=ShutterDatasheet(**sheet))
     raise ValueError(f"unknown device kind {kind!r}; expected one of {', '.join(KINDS)}")
 
 
@@ -80,7 +92,8 @@ class DeviceProcess:
         self.publish_effect = publish_effect
         self.publish_done = publish_done
         # Ticks handled in bus order in the main loop (see the module docstring).
-        self.synced = callable(getattr(self.logic, "take_effects", None))
+        self.synced = kind in EFFECT_KINDS or bool(cfg.get("flash_receiver", False))
+        self.pending: list[Any] = []  # effects the logic returned, not yet published
         self.catch_up_timeouts = 0
         self.malformed = 0
         self._ready = getattr(bus, "lockstep_ready", None)
@@ -143,19 +156,57 @@ class DeviceProcess:
             if not msg.is_error_frame:
                 self.on_frame(msg)
 
+    def _outs(self, result: Any) -> list[Out]:
+        """Frames of a logic call; effects it returned beside them are kept for the world."""
+        if not isinstance(result, tuple):
+            return list(result)
+        outs, effect = result
+        if isinstance(effect, list):
+            self.pending.extend(effect)
+        elif effect is not None:
+            self.pending.append(effect)
+        return list(outs)
+
     def on_tick_synced(self, sim_ns: int) -> None:
         """A world frame starts, for a device with effects: catch up, tick, publish."""
         self.catch_up(sim_ns)
         with self.lock:
             self.last_tick_ns = max(self.last_tick_ns, sim_ns)
             logic: Any = self.logic
-            self.send(logic.on_tick(sim_ns, self.frame_ns))
-            for payload in logic.take_effects():
-                if self.publish_effect is not None:
-                    self.publish_effect(payload)
+            if isinstance(logic, SunSensorDevice):
+                # Image-driven: its sun image (after its flash readouts) sets its promise.
+                self.pending.extend(logic.take_effects())
+            else:
+                self.send(self._outs(logic.on_tick(sim_ns, self.frame_ns)))
+            if self.publish_effect is not None:
+                for effect in self.pending:
+                    self.publish_effect(effect)
+            self.pending.clear()
             if self.publish_done is not None:
                 self.publish_done(sim_ns)
-            self.promise(sim_ns + self.frame_ns)
+            if not isinstance(logic, SunSensorDevice):
+                self.promise(sim_ns + self.frame_ns)
+
+    def on_flash_image(self, img: Any) -> None:
+        """A flash readout arrives (sun sensor in SUN_AND_FLASH mode)."""
+        with self.lock:
+            if isinstance(self.logic, SunSensorDevice):
+                self.send(self.logic.on_flash_image(img, self.last_tick_ns))
+
+    def on_shutter_rx(self, msg: Any) -> None:
+        """What the messenger's receive camera saw (frames, samples or slot bits)."""
+        with self.lock:
+            logic = self.logic
+            if not isinstance(logic, ShutterDevice):
+                return
+            kind = type(msg).__name__
+            if kind == "ShutterFrames":
+                outs = logic.on_rx_frames(msg.sim_time_ns, msg.images(), msg.frame_period_ps)
+            elif kind == "ShutterSamples":
+                outs = logic.on_rx_samples(msg.sim_time_ns, msg.samples(), msg.frame_period_ps)
+            else:
+                outs = logic.on_rx_bits(msg.sim_time_ns, msg.slots(), msg.slot_period_ps)
+            self.send(outs)
 
     def on_image(self, img: Any) -> None:
         """A sun-sensor exposure arrives (sun sensor)."""
@@ -176,10 +227,8 @@ class DeviceProcess:
                 outs, act = logic.on_frame(msg, sim_ns)
                 if act is not None and self.publish_actuation is not None:
                     self.publish_actuation(*act)
-            elif isinstance(logic, ClockDevice | SunSensorDevice):
-                outs = logic.on_frame(msg, sim_ns)
             else:
-                outs = []
+                outs = self._outs(logic.on_frame(msg, sim_ns))  # type: ignore[attr-defined]
             self.send(outs)
 
 
@@ -200,7 +249,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         Actuation,
         ClockTick,
         EffectsDone,
+        FlashImage,
+        FlashSensorConfig,
+        LedEmission,
+        ShutterBits,
+        ShutterFrames,
+        ShutterPattern,
+        ShutterSamples,
         SunSensorImage,
+        WireFormatError,
         clock_key,
         key,
         zenoh_config,
@@ -218,15 +275,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     with zenoh.open(zenoh_config(connect=[cfg["endpoint"]], mode="client")) as session, \
             can.Bus(**cfg["bus"]) as bus:
         pub_act = session.declare_publisher(key(run, "act", sail, "actuator"))
+        # Effects and their done mark on one key: zenoh keeps one publisher's order.
         pub_effect = session.declare_publisher(key(run, "act", sail, kind))
-        pub_done = session.declare_publisher(key(run, "act", sail, kind, "done"))
 
         def publish_actuation(frame_ns: int, turning: int, step_deg: float) -> None:
             pub_act.put(Actuation(frame_ns, turning, step_deg).pack())
 
+        def pack_effect(effect: Any) -> bytes:
+            if kind == "led":
+                return LedEmission(*effect).pack()
+            if kind == "sunsensor":
+                return FlashSensorConfig(*effect).pack()
+            if effect.slots.size == 0:  # shutter: all closed from then on
+                return ShutterPattern.stop(effect.sim_time_ns, effect.shutters).pack()
+            return ShutterPattern.from_slots(effect.sim_time_ns, effect.slot_period_ps,
+                                             effect.slots, effect.coding, effect.transfer_id,
+                                             effect.seq).pack()
+
         dev = DeviceProcess(kind, cfg, bus, publish_actuation,
-                            publish_effect=pub_effect.put,
-                            publish_done=lambda t: pub_done.put(EffectsDone(t).pack()))
+                            publish_effect=lambda e: pub_effect.put(pack_effect(e)),
+                            publish_done=lambda t: pub_effect.put(EffectsDone(t).pack()))
         ticks: queue.SimpleQueue[int] = queue.SimpleQueue()
         wake_r, wake_w = os.pipe()
         os.set_blocking(wake_r, False)
@@ -244,14 +312,33 @@ def main(argv: Sequence[str] | None = None) -> int:
                 dev.on_tick(tick.sim_time_ns)
 
         def on_sense(sample: Any) -> None:
+            payload = bytes(sample.payload)
             try:
-                img = SunSensorImage.unpack(bytes(sample.payload))
+                if payload[:1] == bytes([FlashImage.KIND]):
+                    dev.on_flash_image(FlashImage.unpack(payload))
+                else:
+                    dev.on_image(SunSensorImage.unpack(payload))
+            except ValueError:
+                dev.malformed += 1
+
+        rx_kinds = {c.KIND: c for c in (ShutterFrames, ShutterSamples, ShutterBits)}
+
+        def on_shutter(sample: Any) -> None:
+            payload = bytes(sample.payload)
+            cls = rx_kinds.get(payload[0]) if payload else None
+            try:
+                if cls is None:
+                    raise WireFormatError("not a shutter receive message")
+                msg = cls.unpack(payload)
             except ValueError:
                 dev.malformed += 1
                 return
-            dev.on_image(img)
+            dev.on_shutter_rx(msg)
 
         subs = []
+        if kind == "shutter":
+            subs.append(session.declare_subscriber(key(run, "sense", sail, "shutter"),
+                                                   on_shutter))
         if kind in ("clock", "actuator") or dev.synced:
             subs.append(session.declare_subscriber(clock_key(run), on_clock))
         if kind == "sunsensor":

@@ -9,6 +9,14 @@ SUN_ConfigCmd sets the mode (STANDBY: no sun records; SUN; SUN_AND_FLASH), the C
 rate and the flash threshold; power-on values are SUN, 10 Hz, 10 dB (DBC). A command that
 fails its checks, is out of range, or comes while the node is SAFE changes nothing; the
 status's AckCounter/AckResult say why, and the rejection is counted.
+
+In SUN_AND_FLASH mode the CCD also takes flash frames at FrameRate_Hz of the sail clock
+(:func:`devices.flash_optics.flash_timing`); the node tells the world their timing (an
+effect, see :mod:`devices.process`) and turns each flash readout it gets back into a flash
+record (SUN_FlashFrame, then one SUN_Flash per flash). A readout arrives at the start of
+the world frame after its exposure, so a record goes out at ``latency`` after the later of
+the exposure's end and that frame's start; readouts that arrive together leave 2.5 ms
+apart, in exposure order.
 """
 
 from __future__ import annotations
@@ -19,6 +27,14 @@ import math
 import can
 import numpy as np
 
+from devices.flash_optics import (
+    FlashDatasheet,
+    FlashImageLike,
+    detect_flash_image,
+    flash_record,
+    flash_timing,
+    threshold_sigma,
+)
 from devices.node import NS, AckResult, DeviceNode, NodeState, Out
 from devices.sunsensor_optics import SunSensorDatasheet, process_frame
 
@@ -26,6 +42,8 @@ STATUS_OFFSET_NS = 500_000_000
 HEARTBEAT_OFFSET_NS = 500_000_000  # housekeeping together, mid-frame: one lockstep round
 SNR_MAX_DB = 63.75
 CONFIG_ID = 0x0C0
+# A flash record is at most 16 frames of ≤ 135 µs: spaced by 2.5 ms, records never overlap.
+FLASH_RECORD_SPACING_NS = 2_500_000
 
 
 class SunMode(enum.IntEnum):
@@ -55,11 +73,53 @@ class SunSensorDevice(DeviceNode):
         self.flash_min_snr_db = 10.0
         self.ack_counter = 0
         self.ack_result = AckResult.NONE
+        self.flash_datasheet = FlashDatasheet()
+        self.flash_records = 0
+        self._flash_base_ns = -1
+        self._flash_queued = 0
+        # Flash-frame timing for the world: (sim ns, mode, first exposure, period, exposure,
+        # threshold σ), queued until the process publishes it.
+        self.pending_effects: list[tuple[int, int, int, int, int, float]] = []
 
     def boot(self, sim_ns: int) -> None:
         """Power-on or reset: the configuration returns to its power-on values."""
+        was_flashing = self.boot_sim_ns is not None and self.mode == SunMode.SUN_AND_FLASH
         super().boot(sim_ns)
         self.mode, self.frame_rate_hz, self.flash_min_snr_db = SunMode.SUN, 10, 10.0
+        if was_flashing:
+            self._flash_effect(sim_ns)
+
+    def _flash_effect(self, sim_ns: int) -> None:
+        k = threshold_sigma(self.flash_min_snr_db)
+        if self.mode == SunMode.SUN_AND_FLASH:
+            t = flash_timing(self.clock, self.frame_rate_hz, sim_ns, self.flash_datasheet)
+            self.pending_effects.append((sim_ns, int(self.mode), t.first_exposure_ns,
+                                         t.period_ns, t.exposure_ns, k))
+        else:
+            self.pending_effects.append((sim_ns, int(self.mode), 0, 0, 0, k))
+
+    def take_effects(self) -> list[tuple[int, int, int, int, int, float]]:
+        """The flash timings set since the last call (for the world), oldest first."""
+        out, self.pending_effects = self.pending_effects, []
+        return out
+
+    def on_flash_image(self, image: FlashImageLike, now_ns: int) -> list[Out]:
+        """A flash readout (exposure at ``image.sim_time_ns``) arriving at sim ``now_ns``:
+        the flash record, at ``latency`` after the later of the exposure's end and now."""
+        if self.mode != SunMode.SUN_AND_FLASH or self.state not in (NodeState.OPERATIONAL,
+                                                                    NodeState.SAFE):
+            return []
+        result = detect_flash_image(image, self.flash_datasheet)
+        mid = self.clock.sail_ns(image.sim_time_ns + image.exposure_ns // 2)
+        base = max(image.sim_time_ns + image.exposure_ns, now_ns) + self.latency_ns
+        # Readouts that come together leave one record after the other (a record's frames
+        # back to back, ICD "Multi-frame records"), not interleaved by arbitration.
+        if base != self._flash_base_ns:
+            self._flash_base_ns, self._flash_queued = base, 0
+        at = base + self._flash_queued * FLASH_RECORD_SPACING_NS
+        self._flash_queued += 1
+        self.flash_records += 1
+        return [Out(m, at) for m in flash_record(self, result, mid)]
 
     def on_image(self, sim_ns: int, image: np.ndarray, roi_x0: int, roi_y0: int,
                  exposure_ns: int, frame_ns: int) -> list[Out]:
@@ -114,7 +174,11 @@ class SunSensorDevice(DeviceNode):
             elif self.state is not NodeState.OPERATIONAL:
                 result = AckResult.REJECTED_STATE
             else:
+                was = (self.mode, self.frame_rate_hz, self.flash_min_snr_db)
                 self.mode, self.frame_rate_hz, self.flash_min_snr_db = SunMode(mode), rate, snr_db
+                if was != (self.mode, self.frame_rate_hz, self.flash_min_snr_db) and (
+                        SunMode.SUN_AND_FLASH in (was[0], self.mode)):
+                    self._flash_effect(sim_ns)
         if result is not AckResult.ACCEPTED:
             self.rejected += 1
         self.ack_counter, self.ack_result = max(c.counter, 0), result

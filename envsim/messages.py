@@ -9,10 +9,12 @@ another exception, so every process can count and drop bad payloads.
 Keys (all under ``ants/<run>/``, see :func:`envsim.wire.key`)::
 
     clock                      ClockTick       world → all    lockstep "now"
-    sense/<sail>/sunsensor     SunSensorImage  world → the sail's sun-sensor device
+    sense/<sail>/sunsensor     SunSensorImage  world → the sail's sun-sensor device (its
+                               FlashImage readouts, if any, just before it)
     act/<sail>/actuator        Actuation       actuator → world: the turning of a frame
-    act/<sail>/<device>        (per device)    other effects on the world (rig pose, LEDs…)
-    act/<sail>/<device>/done   EffectsDone     that device's effects are complete up to t
+    act/<sail>/<device>        (per device)    other effects on the world (rig pose, LEDs…),
+                               then EffectsDone: they are complete up to t (one key, so
+                               zenoh keeps their order)
     truth                      Truth           world → recorder: every body, every frame
     world/status               WorldStatus     world → launcher: progress, missed deadlines
     ctl/start                  (empty)         launcher → world: every process is up
@@ -120,9 +122,10 @@ class EffectsDone:
 
     Devices that act on the world other than by turning (the stereo rig's pose, the LEDs'
     flashes, the shutters' patterns) publish their effects on ``act/<sail>/<device>``, then
-    this mark on ``act/<sail>/<device>/done`` once their bus has delivered every frame
-    before that time (lockstep): in lockstep the world renders frame k only after each such
-    device's mark reached the frame's start, so what it renders does not depend on timing.
+    this mark on the same key (one publisher: zenoh keeps the order) once their bus has
+    delivered every frame before that time (lockstep): in lockstep the world renders
+    frame k only after each such device's mark reached the frame's start, so what it
+    renders does not depend on timing.
     """
 
     KIND: ClassVar[int] = 0x24

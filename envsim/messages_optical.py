@@ -10,7 +10,8 @@ Keys (under ``ants/<run>/``)::
 
     act/<sail>/led              LedEmission        LED device → world: what the array emits
     act/<sail>/sunsensor        FlashSensorConfig  sun-sensor device → world: flash frames
-    sense/<sail>/flash          FlashImage         world → the sail's sun-sensor device
+    sense/<sail>/sunsensor      FlashImage         world → the sail's sun-sensor device
+                                                   (before that frame's SunSensorImage)
 """
 
 from __future__ import annotations

@@ -220,3 +220,20 @@ from envsim.messages import (  # noqa: E402
 )
 
 __all__ += ["Actuation", "BodyTruth", "EffectsDone", "SunSensorImage", "Truth", "WorldStatus"]
+
+# The optical devices' messages (LEDs and flashes; the shutter bank's bulk link).
+from envsim.messages_optical import (  # noqa: E402
+    UNTIL_FURTHER_NOTICE,
+    FlashImage,
+    FlashSensorConfig,
+    LedEmission,
+)
+from envsim.messages_shutter import (  # noqa: E402
+    ShutterBits,
+    ShutterFrames,
+    ShutterPattern,
+    ShutterSamples,
+)
+
+__all__ += ["UNTIL_FURTHER_NOTICE", "FlashImage", "FlashSensorConfig", "LedEmission",
+            "ShutterBits", "ShutterFrames", "ShutterPattern", "ShutterSamples"]

@@ -38,7 +38,15 @@ from envsim.messages import (
     Truth,
     WorldStatus,
 )
+from envsim.messages_optical import FlashImage, FlashSensorConfig, LedEmission
+from envsim.optical import Emitter, OpticalBody, flashes_seen
 from envsim.physics import drag_lift_components, light_accel, light_coefficients
+from envsim.render.flashes import (
+    FlashModeParams,
+    flash_background,
+    flash_image_message,
+    render_seen_flashes,
+)
 from envsim.render.sunsensor import (
     SunSensorParams,
     render_sun_sensor,
@@ -87,6 +95,7 @@ class WorldConfig:
     deadline_ms: float = 5000.0
     run: str = "dev"
     endpoint: str = ""
+    flash_link: bool = False  # some sail carries LEDs: the sun sensors read flashes
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WorldConfig:
@@ -131,6 +140,15 @@ class World:
         self.turnings = [0] * len(cfg.sails)
         self.steps_deg = [0.0] * len(cfg.sails)
         self.frames = 0
+        # The optical channel: each sail's LED emissions (time order), each sun sensor's
+        # flash timing, its own noise stream (the sun frames' noise stays as it was), and
+        # the glare statistics of its flash frames, kept while the geometry holds.
+        n = len(cfg.sails)
+        self.led_emissions: list[list[LedEmission]] = [[] for _ in range(n)]
+        self.flash_cfg: list[FlashSensorConfig | None] = [None] * n
+        self.flash_rngs = [np.random.default_rng([cfg.seed, i, 1]) for i in range(n)]
+        self._flash_bg: dict[int, tuple[Any, Any]] = {}
+        self.flash_mode = FlashModeParams()
 
     @property
     def t_ns(self) -> int:
@@ -190,6 +208,59 @@ class World:
             return False
         return True
 
+    def add_emission(self, i: int, e: LedEmission) -> None:
+        """An LED emission of sail i (they come in time order)."""
+        self.led_emissions[i].append(e)
+
+    def set_flash_config(self, i: int, c: FlashSensorConfig) -> None:
+        """Sail i's sun sensor set its flash frames (mode, timing, threshold)."""
+        self.flash_cfg[i] = c
+
+    def _flash_background(self, i: int, c: FlashSensorConfig) -> Any:
+        key = (self.sim.state.attitude[i].tobytes(), c.exposure_ns, c.threshold_sigma,
+               round(self.irradiance_w_m2(i), 3))
+        cached = self._flash_bg.get(i)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        r_au = float(np.linalg.norm(self.sim.state.pos_m[i])) / self.sim.constants.au_m
+        bg = flash_background(self.sun_direction_sensor(i), self.irradiance_w_m2(i),
+                              sun_angular_radius_rad(r_au), self.sun_params[i],
+                              self.flash_mode, c.exposure_ns / NS_PER_S, c.threshold_sigma)
+        self._flash_bg[i] = (key, bg)
+        return bg
+
+    def sense_flashes(self, i: int, t0_ns: int, t1_ns: int) -> list[FlashImage]:
+        """Sail i's flash frames whose exposures start in [t0, t1): every other sail's
+        LEDs through the optical channel, rendered as its flash-mode readout.
+
+        The geometry is the present one (bodies move millimetres between sails' LEDs in a
+        frame); attitudes are those that held through the frame.
+        """
+        c = self.flash_cfg[i]
+        if c is None or c.mode != 2 or c.period_ns <= 0:
+            return []
+        st = self.sim.state
+        emitters = [Emitter(OpticalBody.from_arrays(st.pos_m[j], st.attitude[j]),
+                            self.led_emissions[j])
+                    for j in range(len(self.cfg.sails)) if j != i and self.led_emissions[j]]
+        receiver = OpticalBody.from_arrays(st.pos_m[i], st.attitude[i])
+        k0 = max(0, -(-(t0_ns - c.first_exposure_ns) // c.period_ns))
+        out = []
+        start = c.first_exposure_ns + k0 * c.period_ns
+        while start < t1_ns:
+            seen = flashes_seen(emitters, receiver, start, c.exposure_ns)
+            readout, _ = render_seen_flashes(seen, self._flash_background(i, c),
+                                             self.flash_rngs[i])
+            out.append(flash_image_message(readout, start))
+            start += c.period_ns
+        return out
+
+    def prune_emissions(self, before_ns: int) -> None:
+        """Forget emissions that ended before ``before_ns`` (keep the last one before it)."""
+        for es in self.led_emissions:
+            while len(es) > 1 and es[1].sim_time_ns <= before_ns:
+                es.pop(0)
+
     def actuate(self, i: int, turning: int, step_deg: float) -> None:
         """Record the turning sail i's actuator executes this frame (applied by step)."""
         self.turnings[i] = turning
@@ -237,7 +308,10 @@ class World:
 
 # Devices that act on the world other than by turning: kind → what the world does with one
 # of their effect messages (see envsim.messages.EffectsDone for the protocol).
-EFFECT_DEVICES: dict[str, Callable[[World, int, bytes], None]] = {}
+EFFECT_DEVICES: dict[str, Callable[[World, int, bytes], None]] = {
+    "led": lambda w, i, payload: w.add_emission(i, LedEmission.unpack(payload)),
+    "sunsensor": lambda w, i, payload: w.set_flash_config(i, FlashSensorConfig.unpack(payload)),
+}
 
 
 # -- process ---------------------------------------------------------------------------------
@@ -310,14 +384,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 box.cond.notify_all()
 
         effect_devices = [(s.name, k) for s in cfg.sails for k in s.devices
-                          if k in EFFECT_DEVICES]
+                          if k in EFFECT_DEVICES and (k != "sunsensor" or cfg.flash_link)]
+        # Flash readouts go on the sun sensor's own key, before its sun image: one key, one
+        # order, so the device handles a frame's readouts before the frame's sun image.
+        flash_to = {s.name for s in cfg.sails if "sunsensor" in s.devices and cfg.flash_link}
 
         def on_effect(sample: Any) -> None:
             parts = str(sample.key_expr).split("/")
             payload = bytes(sample.payload)
-            if parts[-1] == "done":
+            if payload[:1] == bytes([EffectsDone.KIND]):
                 try:
-                    box.put_done(parts[-3], parts[-2], EffectsDone.unpack(payload).sim_time_ns)
+                    box.put_done(parts[-2], parts[-1], EffectsDone.unpack(payload).sim_time_ns)
                 except ValueError:
                     box.malformed += 1
             else:
@@ -326,8 +403,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         subs = [session.declare_subscriber(key(run, "act", "*", "actuator"), on_act),
                 session.declare_subscriber(key(run, "ctl", "start"), on_start)]
         for kind in sorted({k for _, k in effect_devices}):
-            subs += [session.declare_subscriber(key(run, "act", "*", kind), on_effect),
-                     session.declare_subscriber(key(run, "act", "*", kind, "done"), on_effect)]
+            subs.append(session.declare_subscriber(key(run, "act", "*", kind), on_effect))
         world.warm_up()
         token = session.liveliness().declare_token(key(run, "proc", "world"))
         with box.cond:
@@ -357,6 +433,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             for sail, kind, payload in box.take_effects():
                 if not world.apply_effect(sail, kind, payload):
                     box.malformed += 1
+            # Flash frames exposed during the frame that just ended (their LED commands are
+            # all in now), read out at this frame's start; before the sun image, in order.
+            if flash_to and t > 0:
+                for i, s in enumerate(cfg.sails):
+                    if s.name in flash_to:
+                        for flash in world.sense_flashes(i, t - cfg.frame_ns, t):
+                            pub_sense[s.name].put(flash.pack())
+                world.prune_emissions(t - cfg.frame_ns)
             sun_truths = {}
             for i, s in enumerate(cfg.sails):
                 if s.name in pub_sense:

@@ -52,6 +52,8 @@ class Config:
     start_s: float = 0.0
     tolerance_deg: float = 0.5
     step_deg: float = 0.5
+    led_beacon: bool = False  # light every LED at boot (a beacon for other sails)
+    read_flashes: bool = False  # put the sun sensor in SUN_AND_FLASH mode at boot
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
@@ -99,6 +101,8 @@ class FlightSoftware:
         self.steps: list[StepLog] = []
         self.keep_steps = 0  # tests set this to keep a history
         self.mode = Mode.BOOT
+        self.flash_frames = 0  # flash records heard (the firefly link comes later)
+        self.flashes_seen = 0
 
     # -- the step ------------------------------------------------------------------------
     def _devices_ok(self, now: int | None) -> bool:
@@ -141,6 +145,17 @@ class FlightSoftware:
             ),
         ]
 
+    def _boot_commands(self) -> list[can.Message]:
+        """What the configuration asks for once the sail's clock is known."""
+        out = []
+        if self.config.read_flashes:
+            out.append(self.codec.encode("SUN_ConfigCmd", Mode=2, FrameRate_Hz=10,
+                                         FlashMinSnr_dB=10.0))
+        if self.config.led_beacon:
+            out.append(self.codec.encode("LED_Cmd", Mode=1, Pattern=0xFF, Intensity_pct=100.0,
+                                         Duration_us=0))
+        return out
+
     def _heartbeat(self, now: int) -> list[can.Message]:
         assert self.boot_ns is not None
         state = {Mode.SAFE: 2, Mode.BOOT: 0}.get(self.mode, 1)
@@ -163,6 +178,7 @@ class FlightSoftware:
             assert now is not None
             if self.boot_ns is None:
                 self.boot_ns = now
+                out += self._boot_commands()
             second = (now - self.boot_ns) // NS
             if self.last_heartbeat_s != second:
                 self.last_heartbeat_s = second
@@ -175,6 +191,10 @@ class FlightSoftware:
             if quiet and (self.last_step_ns is None or now - self.last_step_ns >= NS):
                 out += self._step(None)
             return out
+        if rx.name == "SUN_FlashFrame":
+            self.flash_frames += 1
+        elif rx.name == "SUN_Flash":
+            self.flashes_seen += 1
         record = self.sun.on_rx(rx, now)
         if record is not None:
             return self._step(record)

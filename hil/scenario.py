@@ -16,7 +16,7 @@ Sections::
     [[sail]]       name, r_au, phase_deg, theta_deg, turn_step_deg, reflectivity,
                    clock_offset_s, clock_drift_ppm, devices = [...],
                    [sail.fsw] behaviour, theta_deg, start_s ...,
-                   [sail.sunsensor], [sail.actuator], [sail.clock] device parameters
+                   [sail.sunsensor], [sail.actuator], [sail.clock], [sail.led] device parameters
     [outputs]      candump, telemetry, report
     [[fault]]      kind, bus, start_s, end_s, ...   (see hil.faults)
 """
@@ -96,7 +96,8 @@ def _name(default: str | None = None) -> Field:
 
 
 FLOAT = (int, float)
-DEVICE_KINDS = ("sunsensor", "actuator", "clock")
+DEVICE_KINDS = ("sunsensor", "actuator", "clock", "led")
+DEFAULT_DEVICES = ("sunsensor", "actuator", "clock")
 BEHAVIOURS = ("hold-theta", "sun-track", "edge-on")
 
 SUNSENSOR_SCHEMA: dict[str, Any] = {
@@ -107,6 +108,13 @@ SUNSENSOR_SCHEMA: dict[str, Any] = {
 }
 ACTUATOR_SCHEMA: dict[str, Any] = {
     "max_step_deg": _f(FLOAT, 5.0, 0.0, 45.0, lo_open=True, unit="deg"),
+}
+LED_SCHEMA: dict[str, Any] = {
+    "intensity_w_sr": Field(list, [1.0] * 8, False,
+                            lambda v: len(v) == 8 and all(isinstance(x, int | float) and
+                                                          0.0 <= x <= 1e4 for x in v),
+                            "8 radiant intensities in W/sr at 100 %, each 0 … 1e4"),
+    "failed_mask": _f(int, 0, 0, 255, unit="bit i set = LED i failed"),
 }
 CLOCK_SCHEMA: dict[str, Any] = {
     "beacon_ms": _f(int, 1000, 10, 1000, unit="ms"),
@@ -121,6 +129,8 @@ FSW_SCHEMA: dict[str, Any] = {
     "channel": Field(str, None, False, lambda v: bool(v), "a CAN channel name"),
     "command": Field(list, None, False, lambda v: all(isinstance(x, str) for x in v),
                      "a command line as a list of strings (your flight software)"),
+    "led_beacon": Field(bool, False),
+    "read_flashes": Field(bool, False),
 }
 SAIL_SCHEMA: dict[str, Any] = {
     "name": _name(),
@@ -131,7 +141,7 @@ SAIL_SCHEMA: dict[str, Any] = {
     "reflectivity": _f(FLOAT, 1.0, 0.0, 1.0),
     "clock_offset_s": _f(FLOAT, 0.0, -1e6, 1e6, unit="s"),
     "clock_drift_ppm": _f(FLOAT, 0.0, -1000.0, 1000.0, unit="ppm"),
-    "devices": Field(list, list(DEVICE_KINDS), False,
+    "devices": Field(list, list(DEFAULT_DEVICES), False,
                      lambda v: all(isinstance(x, str) and x in DEVICE_KINDS for x in v)
                      and len(set(v)) == len(v),
                      "a list of distinct device kinds from " + ", ".join(DEVICE_KINDS)),
@@ -139,6 +149,7 @@ SAIL_SCHEMA: dict[str, Any] = {
     "sunsensor": SUNSENSOR_SCHEMA,
     "actuator": ACTUATOR_SCHEMA,
     "clock": CLOCK_SCHEMA,
+    "led": LED_SCHEMA,
 }
 BALL_SCHEMA: dict[str, Any] = {
     "name": _name(),
@@ -263,6 +274,14 @@ def _cross_checks(source: str, sc: dict[str, Any]) -> None:
             raise ScenarioError(source, f"sail[{i}].devices",
                                 f"got {sail['devices']}; behaviour {fsw['behaviour']!r} "
                                 "needs 'sunsensor', 'actuator' and 'clock'")
+        if fsw["led_beacon"] and "led" not in sail["devices"]:
+            raise ScenarioError(source, f"sail[{i}].fsw.led_beacon",
+                                f"true, but the sail's devices are {sail['devices']}; "
+                                "expected 'led' among them")
+        if fsw["read_flashes"] and "sunsensor" not in sail["devices"]:
+            raise ScenarioError(source, f"sail[{i}].fsw.read_flashes",
+                                f"true, but the sail's devices are {sail['devices']}; "
+                                "expected 'sunsensor' among them")
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

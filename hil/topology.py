@@ -17,7 +17,13 @@ NS = 1_000_000_000
 # What each device listens to (NMT, its own commands, the clock its own sync's echo): a
 # device never wakes for the rest of its bus's traffic.
 DEVICE_RX_IDS = {"sunsensor": (0x000, 0x0C0), "actuator": (0x000, 0x0B0),
-                 "clock": (0x000, 0x010)}
+                 "clock": (0x000, 0x010), "led": (0x000, 0x0D0, 0x701),
+                 "shutter": (0x000, 0x0F0, 0x570, 0x571, 0x701)}
+
+
+def flash_link(sc: Scenario) -> bool:
+    """Whether any sail carries LEDs: then every sun sensor also reads flashes."""
+    return any("led" in s["devices"] for s in sc.sails)
 
 
 @dataclass(frozen=True)
@@ -54,6 +60,7 @@ def world_config(sc: Scenario, run: str, endpoint: str) -> dict[str, Any]:
         "deadline_ms": float(r["deadline_ms"]),
         "run": run,
         "endpoint": endpoint,
+        "flash_link": flash_link(sc),
     }
 
 
@@ -77,6 +84,7 @@ def device_config(sc: Scenario, sail: dict[str, Any], kind: str, run: str,
         "clock_offset_ns": round(sail["clock_offset_s"] * NS),
         "clock_drift_ppm": sail["clock_drift_ppm"],
         "params": dict(sail.get(kind, {})),
+        "flash_receiver": kind == "sunsensor" and flash_link(sc),
         "bus": bus_kwargs(sc, sail, kind, run, endpoint,
                           receive_own_messages=(kind == "clock"), lockstep_ticked=True,
                           can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False}
@@ -99,6 +107,8 @@ def fsw_config(sc: Scenario, sail: dict[str, Any], run: str, endpoint: str) -> d
         "start_s": f["start_s"],
         "tolerance_deg": f["tolerance_deg"],
         "step_deg": sail["turn_step_deg"],
+        "led_beacon": f["led_beacon"],
+        "read_flashes": f["read_flashes"],
     }
 
 

@@ -22,7 +22,7 @@ from flightsw.icd import Codec
 
 CLOCK = SailClockModel(offset_ns=5 * NS, drift_ppm=20.0)
 DB = load_database()
-KINDS = ("clock", "actuator", "sunsensor")
+KINDS = ("clock", "actuator", "sunsensor", "led", "shutter")
 
 
 def _device(kind: str) -> DeviceNode:
