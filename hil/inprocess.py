@@ -19,10 +19,12 @@ import can
 
 from devices.actuator import ActuatorDevice
 from devices.clock import ClockDevice
+from devices.led import LedDevice
 from devices.node import DeviceNode, Out
 from devices.process import make_device
 from devices.sunsensor import SunSensorDevice
 from envsim.messages import Truth
+from envsim.messages_optical import FlashSensorConfig, LedEmission
 from envsim.world import World, WorldConfig
 from flightsw.app import Config as FswConfig
 from flightsw.app import FlightSoftware
@@ -149,6 +151,11 @@ class InProcessBench:
                 return outs
             if isinstance(dev, ClockDevice | SunSensorDevice):
                 return dev.on_frame(msg, t)
+            if isinstance(dev, LedDevice):
+                outs, emission = dev.on_frame(msg, t)
+                if emission is not None:
+                    self.world.add_emission(sail, LedEmission(*emission))
+                return outs
             return []
 
         return handle
@@ -162,7 +169,18 @@ class InProcessBench:
         for i, bus in enumerate(self.buses):
             devs = self.devices[i]
             sun = devs.get("sunsensor")
+            led = devs.get("led")
+            if isinstance(led, LedDevice):
+                outs, emission = led.on_tick(t, self.frame_ns)
+                if emission is not None:
+                    w.add_emission(i, LedEmission(*emission))
+                bus.schedule("led", outs, t)
             if isinstance(sun, SunSensorDevice):
+                for cfg in sun.take_effects():
+                    w.set_flash_config(i, FlashSensorConfig(*cfg))
+                if t > 0:  # the frame that ended: its LED commands are all in
+                    for flash in w.sense_flashes(i, t - self.frame_ns, t):
+                        bus.schedule("sunsensor", sun.on_flash_image(flash, t), t)
                 img, st = w.sense_sunsensor(i)
                 sun_truths[i] = st
                 bus.schedule("sunsensor", sun.on_image(t, img.image(), img.roi_x0, img.roi_y0,
@@ -177,6 +195,7 @@ class InProcessBench:
                 w.actuate(i, turning, step)
         truth = w.truth(sun_truths)
         self.truths.append(truth)
+        w.prune_emissions(t)
         w.step()
         return truth
 

@@ -12,7 +12,9 @@ import math
 import numpy as np
 import pytest
 
+from devices.icd import dbc_path
 from flightsw.behaviours import Mode
+from flightsw.icd import Codec
 from hil.inprocess import InProcessBench
 from hil.scenario import load
 
@@ -84,3 +86,19 @@ def test_same_scenario_same_seed_same_bits() -> None:
         runs.append(([t.pack() for t in b.truths],
                      [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in b.buses[0].log]))
     assert runs[0] == runs[1]
+
+
+def test_the_optical_link_in_process_matches_photometry() -> None:
+    """The optical-link scenario without processes: the leader's beacon seen by the
+    follower's sun sensor, 10 flash frames a second, 4 W/sr over 1 km."""
+    sc = load("scenarios/optical-link.toml", ["run.duration_s=4"])
+    b = InProcessBench(sc)
+    b.run()
+    codec = Codec(dbc_path())
+    follower = next(bus for bus in b.buses if bus.name == "follower")
+    heads = [codec.decode(m) for m in follower.log if m.arbitration_id == 0x242]
+    flashes = [codec.decode(m) for m in follower.log if m.arbitration_id == 0x243]
+    assert len(heads) >= 30 and all(h.ok and h.signals["FlashCount"] == 1 for h in heads)
+    assert all(f.ok for f in flashes) and len(flashes) == len(heads)
+    for f in flashes:
+        assert f.signals["Irradiance_dBWm2"] == pytest.approx(10 * math.log10(4e-6), abs=0.1)
