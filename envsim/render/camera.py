@@ -88,10 +88,15 @@ __all__ = [
 ]
 
 _jit = njit(cache=True, error_model="numpy", boundscheck=False, nogil=True)
+# Pixel arithmetic may be contracted (fused multiply-add) and divisions turned into
+# reciprocals: results still depend on nothing but the inputs, frame after frame.
+_jit_fast = njit(cache=True, error_model="numpy", boundscheck=False, nogil=True,
+                 fastmath={"contract", "arcp", "nsz"})
 _IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 
 _LAMBDA_INVERSION = 10.0  # below: Poisson by inversion (one uniform)
 _LAMBDA_NORMAL = 100.0  # from here up: Cornish–Fisher normal; between: PTRS
+_READ_SMOOTH_E = 3.0  # read noise from which the Cornish–Fisher normal serves every mean
 _TABLE_MAX_LAMBDA = 30.0  # uniform backgrounds up to this mean are drawn from their exact law
 _TABLE_MAX_CODES = 1 << 16
 _GUIDE_BITS = 10
@@ -275,16 +280,16 @@ def radiance_electrons_per_px(radiance_w_m2_sr: float | np.ndarray, params: Came
 def _add_points(mean_e: np.ndarray, u: np.ndarray, v: np.ndarray, n_e: np.ndarray,
                 sigma: float) -> None:
     rows, cols = mean_e.shape
-    reach = max(2, math.ceil(4.0 * sigma))
+    reach = 5.5 * sigma + 0.5  # what lies beyond is < 4e-8 of the source
     k = 1.0 / (math.sqrt(2.0) * sigma)
     for m in range(u.shape[0]):
-        if not (n_e[m] > 0.0):
+        if not (n_e[m] > 0.0 and abs(u[m]) < 1e9 and abs(v[m]) < 1e9):
             continue
         uc, vc = u[m], v[m]
-        j0 = max(0, math.floor(uc) - reach)
-        j1 = min(cols - 1, math.floor(uc) + reach + 1)
-        i0 = max(0, math.floor(vc) - reach)
-        i1 = min(rows - 1, math.floor(vc) + reach + 1)
+        j0 = max(0, math.floor(uc - reach))
+        j1 = min(cols - 1, math.ceil(uc + reach))
+        i0 = max(0, math.floor(vc - reach))
+        i1 = min(rows - 1, math.ceil(vc + reach))
         if j0 > j1 or i0 > i1:
             continue
         wx = np.empty(j1 - j0 + 1)
@@ -431,7 +436,7 @@ def _poisson_exact(lam: float, next_u64: Any, state: int) -> float:
             return float(k)
 
 
-@_jit
+@njit(inline="always", cache=True, error_model="numpy", boundscheck=False, nogil=True)
 def _cornish_fisher(z: float, skew: float, kurt: float) -> float:
     """The standardised quantile of a law with this skewness and excess kurtosis at the
     normal quantile z (Cornish–Fisher, to the order of the kurtosis)."""
@@ -443,40 +448,31 @@ def _cornish_fisher(z: float, skew: float, kurt: float) -> float:
 @_jit
 def _pixel(lam: float, full_well: float, read_e: float, inv_gain: float, bias: float,
            adc_max: float, res: np.ndarray, next_u64: Any, state: int) -> tuple[float, bool]:
-    """One pixel of mean charge ``lam`` e⁻ through the noise chain: (code, saturated)."""
-    if lam < _LAMBDA_NORMAL:
-        q = _poisson_exact(lam, next_u64, state) if lam > 0.0 else 0.0
+    """One pixel of mean charge ``lam`` e⁻ through the noise chain: (code, saturated).
+
+    The scalar path, for the pixels the batches leave: exact Poisson counts (read noise
+    below 3 e⁻ and λ < 100), or the Cornish–Fisher count where the full well may clip."""
+    if lam <= 0.0:
+        q = 0.0
+        full = False
+    elif lam < _LAMBDA_NORMAL:
+        q = _poisson_exact(lam, next_u64, state)
         full = q >= full_well
-        if full:
-            q = full_well
-        v = q + read_e * _normal(res, next_u64, state) if read_e > 0.0 else q
     else:
         sq = math.sqrt(lam)
-        if read_e >= 1.0 and lam + 10.0 * sq < full_well:
-            s2 = lam + read_e * read_e
-            s = math.sqrt(s2)
-            v = lam + s * _cornish_fisher(_normal(res, next_u64, state), lam / (s2 * s),
-                                          lam / (s2 * s2))
-            full = False
-        else:
-            q = math.floor(lam + sq * _cornish_fisher(_normal(res, next_u64, state), 1.0 / sq,
-                                                      1.0 / lam) + 0.5)
-            q = max(q, 0.0)
-            full = q >= full_well
-            if full:
-                q = full_well
-            v = q + read_e * _normal(res, next_u64, state) if read_e > 0.0 else q
-    dn = math.floor(v * inv_gain + bias + 0.5)
-    if dn < 0.0:
-        dn = 0.0
-    if dn >= adc_max:
-        dn = adc_max
-        full = True
-    return dn, full
+        q = math.floor(lam + sq * _cornish_fisher(_normal(res, next_u64, state), 1.0 / sq,
+                                                  1.0 / lam) + 0.5)
+        q = max(q, 0.0)
+        full = q >= full_well
+    if full:
+        q = full_well
+    v = q + read_e * _normal(res, next_u64, state) if read_e > 0.0 else q
+    dn = min(max(float(math.floor(v * inv_gain + bias + 0.5)), 0.0), adc_max)
+    return dn, full or dn >= adc_max
 
 
 # ---------------------------------------------------------------------------------------
-# The exact law of a background pixel's code, and drawing from it
+# The exact law of a background pixel's code
 # ---------------------------------------------------------------------------------------
 
 
@@ -485,9 +481,9 @@ def _code_cdf(lam: float, full_well: float, read_e: float, inv_gain: float, bias
               adc_max: float) -> tuple[int, np.ndarray]:
     """(k0, cdf): P(code ≤ k0 + i) for a pixel of mean charge ``lam`` (Poisson, clipped at
     the full well, plus N(0, read_e²), then the ADC). Codes below k0 and above the last have
-    less than 1e-30 of probability; the last entry is 1."""
-    # Poisson terms out to where they are below 1e-30 of the total
-    n_max = int(lam + 20.0 * math.sqrt(lam) + 40.0)
+    less than 1e-30 of probability; the last entry is 1. Empty when the law spans more
+    than 65536 codes."""
+    n_max = int(lam + 20.0 * math.sqrt(lam) + 40.0)  # Poisson terms beyond are < 1e-30
     pn = np.empty(n_max + 1)
     p = math.exp(-lam)
     for n in range(n_max + 1):
@@ -541,36 +537,166 @@ def _guide(cdf: np.ndarray) -> np.ndarray:
     return guide
 
 
+# ---------------------------------------------------------------------------------------
+# Batches: words, background codes, normals, scene pixels
+# ---------------------------------------------------------------------------------------
+
+_CHUNK = 2048  # pixels per batch: the batch's buffers stay in the cache
+
+
+@_jit
+def _fill_words(buf: np.ndarray, n: int, next_u64: Any, state: int) -> None:
+    """``n`` 64-bit words from the stream into ``buf``, in a loop that keeps nothing in
+    float registers (every call through the bit generator's pointer spills them)."""
+    for i in range(n):
+        buf[i] = next_u64(state)
+
+
 @_jit
 def _fill_background(flat: np.ndarray, k0: int, cdf: np.ndarray, guide: np.ndarray,
-                     adc_max: float, next_u64: Any, state: int) -> int:
-    """Every pixel of ``flat`` drawn from the background's code law; returns the number
-    of pixels at the ADC's top code."""
+                     next_u64: Any, state: int) -> None:
+    """Every pixel of ``flat`` drawn from the background's code law."""
     n = flat.size
-    saturated = 0
-    top = int(adc_max)
-    m = 0
+    n_words = (n + _PER_WORD - 1) // _PER_WORD
+    words = np.empty(n_words, np.uint64)
+    _fill_words(words, n_words, next_u64, state)
     mask = np.uint64(_GUIDE_SIZE - 1)
-    scale = 1.0 / _GUIDE_SIZE
-    while m < n:
-        w = next_u64(state)
+    shift = np.uint64(_GUIDE_BITS)
+    pending = np.empty(n + 1, np.int64)  # pixels whose slice straddles a step of the CDF
+    n_pending = 0
+    whole = n // _PER_WORD
+    for wi in range(whole):
+        w = words[wi]
         for s in range(_PER_WORD):
-            if m >= n:
-                break
-            b = np.int64((w >> np.uint64(_GUIDE_BITS * s)) & mask)
+            b = np.int64(w & mask)
+            w = w >> shift
             g = guide[b]
-            if g >= 0:
-                k = g
-            else:
-                k = -g - 1
-                u = (b + _u53(next_u64, state)) * scale
-                while cdf[k] <= u:
-                    k += 1
-            code = k0 + k
-            flat[m] = code
-            saturated += code >= top
-            m += 1
-    return saturated
+            m = wi * _PER_WORD + s
+            flat[m] = k0 + g  # a placeholder where g < 0, replaced below
+            pending[n_pending] = m * _GUIDE_SIZE + b
+            n_pending += g < 0
+    if whole < n_words:
+        w = words[whole]
+        for m in range(whole * _PER_WORD, n):
+            b = np.int64(w & mask)
+            w = w >> shift
+            g = guide[b]
+            flat[m] = k0 + max(g, 0)
+            pending[n_pending] = m * _GUIDE_SIZE + b
+            n_pending += g < 0
+    for q in range(n_pending):
+        m = pending[q] // _GUIDE_SIZE
+        b = pending[q] % _GUIDE_SIZE
+        k = -guide[b] - 1
+        u = (b + _u53(next_u64, state)) * (1.0 / _GUIDE_SIZE)
+        while cdf[k] <= u:
+            k += 1
+        flat[m] = k0 + k
+
+
+@_jit
+def _fill_normals(z: np.ndarray, n: int, words: np.ndarray, slow: np.ndarray,
+                  next_u64: Any, state: int) -> None:
+    """``n`` standard normal deviates into ``z``: the ziggurat's fast path for a batch of
+    32-bit halves, then the wedge and tail tests, with those same bits, for the 2.8 %
+    that need them. ``words`` (≥ n/2) and ``slow`` (≥ n) are scratch."""
+    _fill_words(words, (n + 1) // 2, next_u64, state)
+    n_slow = 0
+    for i in range(n):
+        w = words[i >> 1] >> np.uint64(32 * (i & 1))
+        layer = np.int64(w & np.uint64(0x7F))
+        x = float(np.int64((w >> np.uint64(8)) & np.uint64(0xFFFFFF))) * (
+            1.0 / 16777216.0) * _ZIG_X[layer]
+        z[i] = -x if (w >> np.uint64(7)) & np.uint64(1) else x
+        slow[n_slow] = i
+        n_slow += x >= _ZIG_X[layer + 1]
+    for k in range(n_slow):
+        i = slow[k]
+        z[i] = _zig32(words[i >> 1] >> np.uint64(32 * (i & 1)), next_u64, state)
+
+
+@_jit_fast
+def _cf_codes(out: np.ndarray, lam: np.ndarray, sel: np.ndarray, n: int, z: np.ndarray,
+              read_e: float, inv_gain: float, bias: float, adc_max: float,
+              scratch: np.ndarray) -> None:
+    """``out[sel[k]]``: the code of a pixel of mean charge ``lam[sel[k]]`` by the
+    Cornish–Fisher normal, one deviate each from ``z``. Gathered into ``scratch`` first,
+    so that the arithmetic runs over contiguous memory (vectorised)."""
+    r2 = read_e * read_e
+    for k in range(n):
+        scratch[k] = lam[sel[k]]
+    for k in range(n):
+        lk = scratch[k]
+        s2 = lk + r2
+        s = math.sqrt(s2)
+        skew = lk / (s2 * s)
+        kurt = lk / (s2 * s2)
+        zk = z[k]
+        z2 = zk * zk
+        w = (zk + skew * (z2 - 1.0) * (1.0 / 6.0) + kurt * zk * (z2 - 3.0) * (1.0 / 24.0)
+             - skew * skew * zk * (2.0 * z2 - 5.0) * (1.0 / 36.0))
+        scratch[k] = min(max(math.floor((lk + s * w) * inv_gain + bias + 0.5), 0.0), adc_max)
+    for k in range(n):
+        out[sel[k]] = scratch[k]
+
+
+@_jit
+def _draw_batch(lam: np.ndarray, n: int, out: np.ndarray, full: np.ndarray,
+                scratch: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                               np.ndarray, np.ndarray, np.ndarray],
+                full_well: float, read_e: float, inv_gain: float, bias: float,
+                adc_max: float, next_u64: Any, state: int) -> None:
+    """Codes ``out[:n]`` (and full-well flags ``full[:n]``) of pixels of mean charge
+    ``lam[:n]`` (n ≤ ``_CHUNK``). Deviates are drawn in batches; only the scalar class
+    (exact Poisson by rejection, or near the full well) draws as it goes."""
+    bright, faint, other, z, zf, words, slow, uw = scratch
+    # λ + 10 √λ < full well  ⟺  λ < (√(25 + full well) − 5)²: the full well cannot clip
+    cf_max = (math.sqrt(25.0 + full_well) - 5.0) ** 2 if read_e >= 1.0 else -1.0
+    # With enough read noise the Cornish–Fisher normal holds for every mean (see above)
+    cf_min = 0.0 if read_e >= _READ_SMOOTH_E else _LAMBDA_NORMAL
+    nb = 0
+    nf = 0
+    no = 0
+    for k in range(n):
+        lk = lam[k]
+        full[k] = False
+        if cf_min <= lk < cf_max:
+            bright[nb] = k
+            nb += 1
+        elif lk < _LAMBDA_INVERSION and lk < full_well:
+            faint[nf] = k
+            nf += 1
+        else:
+            other[no] = k
+            no += 1
+    if nb:
+        _fill_normals(z, nb, words, slow, next_u64, state)
+        _cf_codes(out, lam, bright, nb, z, read_e, inv_gain, bias, adc_max, zf)
+    if nf:
+        _fill_words(uw, nf, next_u64, state)
+        if read_e > 0.0:
+            _fill_normals(zf, nf, words, slow, next_u64, state)
+    for q in range(nf):
+        k = faint[q]
+        lk = lam[k]
+        u = float(np.int64(uw[q] >> np.uint64(11))) * (1.0 / 9007199254740992.0)
+        p = math.exp(-lk)
+        cdf = p
+        c = 0.0
+        while u > cdf and c < 1000.0:
+            c += 1.0
+            p *= lk / c
+            cdf += p
+        if c >= full_well:
+            c = full_well
+            full[k] = True
+        v = c + read_e * zf[q] if read_e > 0.0 else c
+        out[k] = min(max(math.floor(v * inv_gain + bias + 0.5), 0.0), adc_max)
+    res = np.zeros(2, np.uint64)
+    for q in range(no):
+        k = other[q]
+        out[k], full[k] = _pixel(lam[k], full_well, read_e, inv_gain, bias, adc_max, res,
+                                 next_u64, state)
 
 
 @_jit
@@ -586,42 +712,77 @@ def _expose_kernel(image: np.ndarray, win_x0: int, win_y0: int, data: np.ndarray
     """
     rows, cols = image.shape
     flat = image.reshape(rows * cols)
-    res = np.zeros(2, np.uint64)
-    saturated = 0
     k0 = 0
     cdf = np.empty(0)
     if use_table:
         k0, cdf = _code_cdf(lam_b, full_well, read_e, inv_gain, bias, adc_max)
         use_table = cdf.size > 0
+    scratch = (np.empty(_CHUNK, np.int64), np.empty(_CHUNK, np.int64),
+               np.empty(_CHUNK, np.int64), np.empty(_CHUNK), np.empty(_CHUNK),
+               np.empty(_CHUNK, np.uint64), np.empty(_CHUNK, np.int64),
+               np.empty(_CHUNK, np.uint64))
+    lam = np.empty(_CHUNK)
+    where = np.empty(_CHUNK, np.int64)
+    out = np.empty(_CHUNK)
+    full = np.empty(_CHUNK, np.bool_)
+    saturated = 0
+    n = 0
     if use_table:
-        saturated = _fill_background(flat, k0, cdf, _guide(cdf), adc_max, next_u64, state)
+        _fill_background(flat, k0, cdf, _guide(cdf), next_u64, state)
+        if k0 + cdf.size - 1 >= adc_max:
+            for m in range(rows * cols):
+                saturated += flat[m] >= adc_max
+        # Scene pixels: the background draw is replaced by one with the whole mean (signal
+        # and dark charge are independent Poisson processes; their sum is one).
+        for p in range(meta.shape[0]):
+            px0, py0, pw, ph, off = meta[p, 0], meta[p, 1], meta[p, 2], meta[p, 3], meta[p, 4]
+            for i in range(max(py0, win_y0), min(py0 + ph, win_y0 + rows)):
+                base = off + (i - py0) * pw - px0
+                row = (i - win_y0) * cols - win_x0
+                for j in range(max(px0, win_x0), min(px0 + pw, win_x0 + cols)):
+                    mean = data[base + j]
+                    if mean > 0.0:
+                        m = row + j
+                        saturated -= flat[m] >= adc_max
+                        where[n] = m
+                        lam[n] = mean + lam_b
+                        n += 1
+                        if n == _CHUNK:
+                            _draw_batch(lam, n, out, full, scratch, full_well, read_e,
+                                        inv_gain, bias, adc_max, next_u64, state)
+                            for q in range(n):
+                                flat[where[q]] = np.uint16(out[q])
+                                saturated += full[q] or out[q] >= adc_max
+                            n = 0
     else:
-        for m in range(rows * cols):
-            dn, full = _pixel(lam_b, full_well, read_e, inv_gain, bias, adc_max, res,
-                              next_u64, state)
-            flat[m] = np.uint16(dn)
-            saturated += full
-    # Scene pixels: their background draw is discarded and the pixel drawn again with its
-    # whole mean (signal and dark charge are independent Poisson processes; their sum is one).
-    for p in range(meta.shape[0]):
-        px0, py0, pw, ph, off = meta[p, 0], meta[p, 1], meta[p, 2], meta[p, 3], meta[p, 4]
-        i_lo = max(py0, win_y0)
-        i_hi = min(py0 + ph, win_y0 + rows)
-        j_lo = max(px0, win_x0)
-        j_hi = min(px0 + pw, win_x0 + cols)
-        for i in range(i_lo, i_hi):
-            base = off + (i - py0) * pw - px0
-            r = i - win_y0
-            for j in range(j_lo, j_hi):
-                mean = data[base + j]
-                if mean > 0.0:
-                    c = j - win_x0
-                    if image[r, c] >= adc_max:
-                        saturated -= 1
-                    dn, full = _pixel(mean + lam_b, full_well, read_e, inv_gain, bias,
-                                      adc_max, res, next_u64, state)
-                    image[r, c] = np.uint16(dn)
-                    saturated += full
+        # Every pixel is drawn with its whole mean, row by row.
+        row_mean = np.empty(cols)
+        for r in range(rows):
+            row_mean[:] = lam_b
+            i = win_y0 + r
+            for p in range(meta.shape[0]):
+                px0, py0, pw, ph, off = meta[p, 0], meta[p, 1], meta[p, 2], meta[p, 3], meta[p, 4]
+                if py0 <= i < py0 + ph:
+                    base = off + (i - py0) * pw - px0
+                    for j in range(max(px0, win_x0), min(px0 + pw, win_x0 + cols)):
+                        row_mean[j - win_x0] += max(data[base + j], 0.0)
+            for c in range(cols):
+                where[n] = r * cols + c
+                lam[n] = row_mean[c]
+                n += 1
+                if n == _CHUNK:
+                    _draw_batch(lam, n, out, full, scratch, full_well, read_e, inv_gain,
+                                bias, adc_max, next_u64, state)
+                    for q in range(n):
+                        flat[where[q]] = np.uint16(out[q])
+                        saturated += full[q] or out[q] >= adc_max
+                    n = 0
+    if n:
+        _draw_batch(lam, n, out, full, scratch, full_well, read_e, inv_gain, bias, adc_max,
+                    next_u64, state)
+        for q in range(n):
+            flat[where[q]] = np.uint16(out[q])
+            saturated += full[q] or out[q] >= adc_max
     return saturated
 
 
@@ -703,7 +864,7 @@ def expose_patches(patches: Sequence[ScenePatch], params: CameraParams,
     if len(boxes) == 1:
         data = boxes[0][2].reshape(-1)
     else:
-        data = np.concatenate([b.reshape(-1) for b in boxes]) if boxes else np.zeros(0)
+        data = np.concatenate([b.reshape(-1) for _, _, b in boxes]) if boxes else np.zeros(0)
     meta = np.zeros((len(boxes), 5), np.int64)
     offset = 0
     for k, (bx, by, b) in enumerate(boxes):
