@@ -8,7 +8,8 @@ and written as a PNG — 16-bit, raw digital numbers, where the sensor is deeper
 the sensor's parameters and the geometry. An 8-bit ``*-preview.png`` stretched from the
 dark level to the brightest pixel is written for eyes.
 
-Renderers are found by device name in :data:`RENDERERS`.
+Renderers are found by device name in :data:`RENDERERS`; ``flash`` is the sun sensor's
+flash mode (every LED of every other sail lit, since no flight software runs).
 """
 
 from __future__ import annotations
@@ -76,9 +77,55 @@ def _sunsensor(world: World, i: int, rng: np.random.Generator) -> Rendered:
     })
 
 
+def _flash(world: World, i: int, rng: np.random.Generator) -> Rendered:
+    """The sun sensor's flash mode (10 Hz frames), every other sail's LEDs all lit."""
+    from envsim.messages_optical import UNTIL_FURTHER_NOTICE, LedEmission
+    from envsim.optical import Emitter, OpticalBody, flashes_seen
+    from envsim.render.flashes import (
+        FlashModeParams,
+        flash_background,
+        flash_exposure_s,
+        render_flash_full_frame,
+    )
+
+    mode, params = FlashModeParams(), world.sun_params[i]
+    exposure_s = flash_exposure_s(10.0, mode)
+    st = world.sim.state
+    emitters, lit = [], []
+    for j, spec in enumerate(world.cfg.sails):
+        if j == i or "led" not in spec.devices:
+            continue
+        on = LedEmission(0, UNTIL_FURTHER_NOTICE, 0xFF, 100.0, (1.0,) * 8)
+        emitters.append(Emitter(OpticalBody.from_arrays(st.pos_m[j], st.attitude[j]), [on]))
+        lit.append(spec.name)
+    t = world.t_ns
+    seen = flashes_seen(emitters, OpticalBody.from_arrays(st.pos_m[i], st.attitude[i]), t,
+                        round(exposure_s * NS_PER_S))
+    r_au = float(np.linalg.norm(st.pos_m[i])) / world.sim.constants.au_m
+    bg = flash_background(world.sun_direction_sensor(i), world.irradiance_w_m2(i),
+                          sun_angular_radius_rad(r_au), params, mode, exposure_s, 10.0)
+    dirs = np.array([f.direction_sensor for f in seen], dtype=np.float64).reshape(-1, 3)
+    fluence = np.array([f.fluence_j_m2 for f in seen], dtype=np.float64)
+    image, readout, truth = render_flash_full_frame(dirs, fluence, bg, rng)
+    return Rendered(image, params.bit_depth, {
+        "mode": "SUN_AND_FLASH flash frame at 10 Hz, threshold 10 dB",
+        "exposure_s": exposure_s,
+        "lit_sails": lit,
+        "note_leds": "every LED of every other sail with an LED array is lit at 100 %",
+        "flashes": [dataclasses.asdict(f) for f in seen],
+        "flash_truth": truth,
+        "events_read_out": int(readout.cutouts.shape[0]) if readout.cutouts.ndim == 3 else 0,
+        "flash_mode": mode,
+        "params": params,
+    })
+
+
 RENDERERS: dict[str, Callable[[World, int, np.random.Generator], Rendered]] = {
     "sunsensor": _sunsensor,
+    "flash": _flash,
 }
+# Renderers of a device's other mode: the device the sail must carry.
+CARRIER = {"flash": "sunsensor"}
 
 
 def render(sc: Scenario, sail: str, device: str, at_s: float) -> tuple[Rendered, dict[str, Any]]:
@@ -100,7 +147,7 @@ def render(sc: Scenario, sail: str, device: str, at_s: float) -> tuple[Rendered,
     if device not in RENDERERS:
         raise RenderError(f"--device {device!r}: no renderer; expected one of "
                           f"{', '.join(sorted(RENDERERS))}")
-    if device not in kinds:
+    if CARRIER.get(device, device) not in kinds:
         raise RenderError(f"--device {device!r}: sail {sail!r} does not carry it (its devices: "
                           f"{', '.join(kinds)})")
     if not (math.isfinite(at_s) and at_s >= 0.0):

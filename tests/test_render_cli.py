@@ -47,3 +47,29 @@ def test_bad_requests_exit_2_with_a_message(args: list[str], words: str, tmp_pat
                                             capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["render", DEMO, *args, "--at", "1", "--out", str(tmp_path)]) == 2
     assert words in capsys.readouterr().err
+
+
+OPTICAL = str(ROOT / "scenarios" / "optical-link.toml")
+
+
+@pytest.mark.parametrize("distance_km", [2.0, 4.0])  # nearer, the spot saturates
+def test_flash_frame_shows_the_leds_with_the_photon_budget_by_hand(distance_km: float,
+                                                                   tmp_path: Path) -> None:
+    phase = 3.83e-7 * distance_km  # the leader ahead along the orbit, on the boresight
+    assert main(["render", OPTICAL, "--sail", "follower", "--device", "flash", "--at", "1",
+                 "--set", f"sail.1.phase_deg={phase}", "--out", str(tmp_path)]) == 0
+    meta = json.loads((tmp_path / "follower-flash-1s.json").read_text())
+    img = cv2.imread(str(tmp_path / meta["image"]), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    # By hand: four 1 W/sr LEDs face the receiver; E = I/d²; a 1 mm lens, 0.8 band filter,
+    # QE 0.5, 3.6e-19 J photons, the exposure the sidecar states; 5 e⁻ per DN.
+    d_m = distance_km * 1000.0 * 0.999994  # the orbit's chord, not its arc: 6 ppm shorter
+    t = meta["truth"]["exposure_s"]
+    lens_m2 = math.pi * 0.5e-3**2
+    e_per_led = 1.0 / d_m**2 * t * lens_m2 * 0.8 * 0.5 / 3.6e-19
+    box = img[637:659, 637:659]
+    bias = float(img[100:300, 100:300].mean())  # dark level (a median of integers is biased)
+    assert (box - bias).sum() * 5.0 == pytest.approx(4 * e_per_led, rel=0.03)
+    _, xs = np.indices(box.shape)
+    w = np.clip(box - bias, 0.0, None)
+    w[w < 20.0] = 0.0
+    assert 637 + (w * xs).sum() / w.sum() == pytest.approx(647.5, abs=0.05)  # on the boresight
