@@ -40,21 +40,27 @@ two threads at once):
   P(DN ≤ k) = Σ_n Pois(n; λ_b) Φ(((k + ½ − bias)·gain − min(n, full well)) / σ_read), and
   each pixel's code is drawn from it by inversion: 10 bits of a 64-bit word pick one of
   1024 equal slices of [0, 1); a slice that lies inside one code's interval gives that code
-  (≈ 98 % of pixels), the others draw 53 more bits and search. That is exact inversion to
-  double precision, six pixels per word, ≈ 1 ns a pixel.
-- **Scene pixels** (mean λ = signal + λ_b): below λ = 10 e⁻ the Poisson count by inversion,
-  below 100 e⁻ by Hörmann's transformed rejection (PTRS, numpy's own algorithm), both exact,
-  then the read noise. From 100 e⁻ up the count plus read noise, V, is drawn as one
-  Cornish–Fisher-corrected normal: V = λ + s (z + γ(z² − 1)/6 + κ(z³ − 3z)/24 −
-  γ²(2z³ − 5z)/36), s² = λ + σ_read², with the skewness γ = λ/s³ and excess kurtosis
-  κ = λ/s⁴ of Poisson + Gaussian, which leaves a distribution error of O(λ^-3/2): against
-  the exact law of the output code the total-variation distance is < 3e-4 at 100 e⁻ (the
-  tests check this by χ² on 10⁶ draws). Read noise ≥ 1 e⁻ smooths the Poisson lattice
-  completely (its characteristic function at 2π is exp(−2π²σ²) < 3e-9), so the lattice is
-  not kept; below 1 e⁻, and where the full well may clip (λ + 10√λ ≥ full well), the count
-  is drawn (Cornish–Fisher, rounded to whole electrons), clipped, and the read noise added.
-- Normal deviates come from a 128-layer ziggurat on 32-bit halves of the words (two
-  deviates per word; x resolved to 2⁻²⁴ of its layer).
+  (≈ 99 % of pixels), the others draw 53 more bits and search. That is exact inversion to
+  double precision, six pixels per word.
+- **Scene pixels** (mean λ = signal + λ_b) with read noise σ_read ≥ 3 e⁻ (the default 5):
+  the count plus read noise, V, is one Cornish–Fisher-corrected normal,
+  V = λ + s (z + γ(z² − 1)/6 + κ(z³ − 3z)/24 − γ²(2z³ − 5z)/36), s² = λ + σ_read², with the
+  skewness γ = λ/s³ and excess kurtosis κ = λ/s⁴ of Poisson + Gaussian. Read noise that
+  large smooths the Poisson lattice away (its characteristic function at 2π is
+  exp(−2π²σ²) < 1e-77) and keeps γ ≤ 0.39/σ_read at every λ, so the law of the output
+  code is met to a total-variation distance of at most 1e-4 (computed against the exact
+  law for λ = 0.01 … 10⁴ e⁻, σ_read 3 and 5 e⁻, gains 1 and 5 e⁻/DN; about 1e-5 at the
+  defaults), which 10⁷ draws of one mean could not tell apart; the tests check it by χ² on
+  10⁶ draws at means from 0.3 to 15,000 e⁻. Each row of a scene patch is drawn in place
+  from its first to its last lit pixel.
+- With less read noise: below λ = 10 e⁻ the Poisson count by inversion, below 100 e⁻ by
+  Hörmann's transformed rejection (PTRS, numpy's own algorithm), both exact, then the read
+  noise; from 100 e⁻ the count by the Cornish–Fisher normal of Poisson alone, rounded to
+  whole electrons (total-variation distance 2e-4 at 100 e⁻, 2e-5 at 1000), then the read
+  noise. The same two-step draw serves wherever the full well may clip
+  (λ + 10√λ ≥ full well), so that the clip comes before the read noise.
+- Normal deviates come from a 256-layer ziggurat on 32-bit halves of the words (two
+  deviates per word; x resolved to 2⁻²³ of its layer, 4e-7 σ).
 
 Every function is pure: no I/O, no clock, no module state.
 """
@@ -162,10 +168,11 @@ class CameraParams:
                 raise CameraConfigError(f"CameraParams.{name}: expected a finite number")
         if self.qe > 1.0:
             raise CameraConfigError(f"CameraParams.qe = {self.qe!r}: expected ≤ 1")
-        if not (isinstance(self.bit_depth, int) and 1 <= self.bit_depth <= 16):
+        if not (isinstance(self.bit_depth, int | np.integer) and 1 <= self.bit_depth <= 16):
             raise CameraConfigError(
                 f"CameraParams.bit_depth = {self.bit_depth!r}: expected 1 … 16 (uint16)")
-        if not (isinstance(self.bias_dn, int) and 0 <= self.bias_dn < 2**self.bit_depth):
+        if not (isinstance(self.bias_dn, int | np.integer)
+                and 0 <= self.bias_dn < 2**self.bit_depth):
             raise CameraConfigError(
                 f"CameraParams.bias_dn = {self.bias_dn!r}: expected 0 … {2**self.bit_depth - 1}")
         r = np.asarray(self.rotation_body_from_cam, dtype=np.float64)
@@ -341,14 +348,14 @@ def _u53(next_u64: Any, state: int) -> float:
 
 
 def _ziggurat_tables() -> tuple[np.ndarray, np.ndarray]:
-    """Marsaglia & Tsang's ziggurat (2000) for f(x) = exp(−x²/2) with 128 layers, bottom up.
+    """Marsaglia & Tsang's ziggurat (2000) for f(x) = exp(−x²/2) with 256 layers, bottom up.
 
     Layer 0 is the base strip (the rectangle under f(r) plus the tail beyond r); layer
     i ≥ 1 is the rectangle of width x[i] between the heights f(x[i]) and f(x[i+1]). All have
-    the area v. Returns (x, f(x)), each of length 129 (x[128] = 0).
+    the area v. Returns (x, f(x)), each of length 257 (x[256] = 0).
     """
-    layers = 128
-    r, v = 3.442619855899, 9.91256303526217e-3  # their constants for 128 layers
+    layers = 256
+    r, v = 3.6541528853610088, 0.00492867323399  # their constants for 256 layers
     x = np.empty(layers + 1)
     x[0] = v / math.exp(-0.5 * r * r)
     x[1] = r
@@ -364,13 +371,13 @@ _ZIG_R = float(_ZIG_X[1])
 
 @_jit
 def _zig32(w: np.uint64, next_u64: Any, state: int) -> float:
-    """A standard normal deviate from the 32 random bits in the low half of ``w`` (7 bits
-    choose the layer, 1 the sign, 24 the abscissa); rejections draw fresh words."""
+    """A standard normal deviate from the 32 random bits in the low half of ``w`` (8 bits
+    choose the layer, 1 the sign, 23 the abscissa); rejections draw fresh words."""
     while True:
-        layer = np.int64(w & np.uint64(0x7F))
-        negative = (w >> np.uint64(7)) & np.uint64(1)
-        x = float(np.int64((w >> np.uint64(8)) & np.uint64(0xFFFFFF))) * (
-            1.0 / 16777216.0) * _ZIG_X[layer]
+        layer = np.int64(w & np.uint64(0xFF))
+        negative = (w >> np.uint64(8)) & np.uint64(1)
+        x = float(np.int64((w >> np.uint64(9)) & np.uint64(0x7FFFFF))) * (
+            1.0 / 8388608.0) * _ZIG_X[layer]
         if x < _ZIG_X[layer + 1]:
             return -x if negative else x
         if layer == 0:  # the tail beyond r, by Marsaglia's exponential rejection
@@ -598,18 +605,19 @@ def _fill_background(flat: np.ndarray, k0: int, cdf: np.ndarray, guide: np.ndarr
 def _fill_normals(z: np.ndarray, n: int, words: np.ndarray, slow: np.ndarray,
                   next_u64: Any, state: int) -> None:
     """``n`` standard normal deviates into ``z``: the ziggurat's fast path for a batch of
-    32-bit halves, then the wedge and tail tests, with those same bits, for the 2.8 %
+    32-bit halves, then the wedge and tail tests, with those same bits, for the 1.2 %
     that need them. ``words`` (≥ n/2) and ``slow`` (≥ n) are scratch."""
     _fill_words(words, (n + 1) // 2, next_u64, state)
     n_slow = 0
     for i in range(n):
         w = words[i >> 1] >> np.uint64(32 * (i & 1))
-        layer = np.int64(w & np.uint64(0x7F))
-        x = float(np.int64((w >> np.uint64(8)) & np.uint64(0xFFFFFF))) * (
-            1.0 / 16777216.0) * _ZIG_X[layer]
-        z[i] = -x if (w >> np.uint64(7)) & np.uint64(1) else x
-        slow[n_slow] = i
-        n_slow += x >= _ZIG_X[layer + 1]
+        layer = np.int64(w & np.uint64(0xFF))
+        x = float(np.int64((w >> np.uint64(9)) & np.uint64(0x7FFFFF))) * (
+            1.0 / 8388608.0) * _ZIG_X[layer]
+        z[i] = -x if (w >> np.uint64(8)) & np.uint64(1) else x
+        if x >= _ZIG_X[layer + 1]:  # 1.2 % of them: a predictable branch
+            slow[n_slow] = i
+            n_slow += 1
     for k in range(n_slow):
         i = slow[k]
         z[i] = _zig32(words[i >> 1] >> np.uint64(32 * (i & 1)), next_u64, state)
@@ -638,6 +646,31 @@ def _cf_codes(out: np.ndarray, lam: np.ndarray, sel: np.ndarray, n: int, z: np.n
         scratch[k] = min(max(math.floor((lk + s * w) * inv_gain + bias + 0.5), 0.0), adc_max)
     for k in range(n):
         out[sel[k]] = scratch[k]
+
+
+@_jit_fast
+def _cf_span(flat: np.ndarray, start: int, mean: np.ndarray, m0: int, n: int,
+             lam_b: float, z: np.ndarray, read_e: float, inv_gain: float, bias: float,
+             adc_max: float) -> int:
+    """``flat[start:start+n]``: codes of pixels of mean charge ``mean[m0:m0+n]`` + λ_b
+    (negative means count as zero) by the Cornish–Fisher normal, one deviate each from
+    ``z``; contiguous, so that it vectorises. Returns how many reached the ADC's top."""
+    r2 = read_e * read_e
+    top = 0
+    for k in range(n):
+        lk = max(mean[m0 + k], 0.0) + lam_b
+        s2 = lk + r2
+        s = math.sqrt(s2)
+        skew = lk / (s2 * s)
+        kurt = lk / (s2 * s2)
+        zk = z[k]
+        z2 = zk * zk
+        w = (zk + skew * (z2 - 1.0) * (1.0 / 6.0) + kurt * zk * (z2 - 3.0) * (1.0 / 24.0)
+             - skew * skew * zk * (2.0 * z2 - 5.0) * (1.0 / 36.0))
+        dn = min(max(math.floor((lk + s * w) * inv_gain + bias + 0.5), 0.0), adc_max)
+        top += dn >= adc_max
+        flat[start + k] = np.uint16(dn)
+    return top
 
 
 @_jit
@@ -729,17 +762,47 @@ def _expose_kernel(image: np.ndarray, win_x0: int, win_y0: int, data: np.ndarray
     n = 0
     if use_table:
         _fill_background(flat, k0, cdf, _guide(cdf), next_u64, state)
-        if k0 + cdf.size - 1 >= adc_max:
+        if k0 + cdf.size - 1 >= adc_max:  # only if the background can reach the top
             for m in range(rows * cols):
                 saturated += flat[m] >= adc_max
         # Scene pixels: the background draw is replaced by one with the whole mean (signal
         # and dark charge are independent Poisson processes; their sum is one).
+        # λ + 10 √λ < full well  ⟺  λ < (√(25 + full well) − 5)²: the full well cannot clip
+        cf_max = (math.sqrt(25.0 + full_well) - 5.0) ** 2
+        smooth = read_e >= _READ_SMOOTH_E
+        z, words, slow = scratch[3], scratch[5], scratch[6]
+        top_bg = k0 + cdf.size - 1 >= adc_max
         for p in range(meta.shape[0]):
             px0, py0, pw, ph, off = meta[p, 0], meta[p, 1], meta[p, 2], meta[p, 3], meta[p, 4]
+            j_lo = max(px0, win_x0)
+            j_hi = min(px0 + pw, win_x0 + cols)
             for i in range(max(py0, win_y0), min(py0 + ph, win_y0 + rows)):
                 base = off + (i - py0) * pw - px0
                 row = (i - win_y0) * cols - win_x0
-                for j in range(max(px0, win_x0), min(px0 + pw, win_x0 + cols)):
+                a = j_lo
+                while a < j_hi and not data[base + a] > 0.0:
+                    a += 1
+                b = j_hi - 1
+                while b >= a and not data[base + b] > 0.0:
+                    b -= 1
+                # the span from the first to the last lit pixel, drawn in place
+                fast = smooth
+                if fast:
+                    peak = 0.0
+                    for j in range(a, b + 1):
+                        peak = max(peak, data[base + j])
+                    fast = peak + lam_b < cf_max
+                if fast:
+                    if top_bg:
+                        for j in range(a, b + 1):
+                            saturated -= flat[row + j] >= adc_max
+                    for j0 in range(a, b + 1, _CHUNK):
+                        count = min(_CHUNK, b + 1 - j0)
+                        _fill_normals(z, count, words, slow, next_u64, state)
+                        saturated += _cf_span(flat, row + j0, data, base + j0, count, lam_b, z,
+                                              read_e, inv_gain, bias, adc_max)
+                    continue
+                for j in range(a, b + 1):
                     mean = data[base + j]
                     if mean > 0.0:
                         m = row + j
