@@ -1,8 +1,9 @@
 """The thin process around a device's logic: its bus, its zenoh session, its loop.
 
 ``python -m devices KIND CONFIG.json`` with KIND one of ``clock``, ``actuator``,
-``sunsensor``, ``led``, ``shutter``. The config (written by the bench) gives the sail, the
-run and zenoh endpoint, the python-can bus arguments, the frame length and the device's parameters.
+``sunsensor``, ``led``, ``shutter``, ``stereo``. The config (written by the bench) gives
+the sail, the run and zenoh endpoint, the python-can bus arguments, the frame length and
+the device's parameters.
 
 Frames a device schedules for a later bus time carry it in ``Message.timestamp``; on the
 bench's bus (``interface="hil"``) that is the frame's transmit time, as SocketCAN's
@@ -41,12 +42,13 @@ from devices.clock import ClockDevice
 from devices.led import LedDevice
 from devices.node import NS, DeviceNode, Out, SailClockModel
 from devices.shutter import ShutterDatasheet, ShutterDevice
+from devices.stereo import StereoDevice
 from devices.sunsensor import SunSensorDevice
 
-KINDS = ("clock", "actuator", "sunsensor", "led", "shutter")
+KINDS = ("clock", "actuator", "sunsensor", "led", "shutter", "stereo")
 # Devices that act on the world other than by turning; the sun sensor joins them when its
 # config says it receives flashes (its flash timing is an effect).
-EFFECT_KINDS = ("led", "shutter")
+EFFECT_KINDS = ("led", "shutter", "stereo")
 CATCH_UP_POLL_S = 0.0005  # a TIME event does not wake recv(): poll while catching up
 CATCH_UP_LIMIT_S = 10.0
 
@@ -69,6 +71,11 @@ def make_device(kind: str, cfg: dict[str, Any]) -> DeviceNode:
         return LedDevice(clock, intensity_100_w_sr=tuple(params.get("intensity_w_sr",
                                                                     [1.0] * 8)),
                          failed_mask=int(params.get("failed_mask", 0)))
+    if kind == "stereo":
+        return StereoDevice(clock, board_length_m=float(params.get("board_length_m", 1.0)),
+                            latency_ns=round(float(params.get("latency_ms", 20.0)) * 1e6),
+                            exposure_s=float(params.get("exposure_us", 200.0)) * 1e-6,
+                            track_roi_px=int(params.get("track_roi_px", 0)))
     if kind == "shutter":
         sheet = {k: params[k] for k in ShutterDatasheet.__dataclass_fields__ if k in params}
         return ShutterDevice(clock, datasheet=ShutterDatasheet(**sheet))
@@ -123,6 +130,14 @@ class DeviceProcess:
             ds = self.logic.datasheet
             process_frame(np.full((32, 32), ds.bias_dn, dtype=np.uint16), 0, 0, ds,
                           exposure_s=1e-4)
+        if isinstance(self.logic, StereoDevice):
+            import numpy as np
+
+            from devices.stereo_optics import measure_target
+
+            sheet = self.logic.datasheet
+            measure_target(np.full((sheet.height_px, sheet.width_px), sheet.bias_dn,
+                                   dtype=np.uint16), 0, 0, sheet, None)
 
     def promise(self, until_ns: int) -> None:
         """Tell a lockstep bus we send nothing unprompted before ``until_ns``."""
@@ -173,19 +188,32 @@ class DeviceProcess:
         with self.lock:
             self.last_tick_ns = max(self.last_tick_ns, sim_ns)
             logic: Any = self.logic
-            if isinstance(logic, SunSensorDevice):
-                # Image-driven: its sun image (after its flash readouts) sets its promise.
-                self.pending.extend(logic.take_effects())
-            else:
+            if not isinstance(logic, SunSensorDevice):
                 self.send(self._outs(logic.on_tick(sim_ns, self.frame_ns)))
+            if callable(getattr(logic, "take_effects", None)):
+                self.pending.extend(logic.take_effects())
             if self.publish_effect is not None:
                 for effect in self.pending:
                     self.publish_effect(effect)
             self.pending.clear()
             if self.publish_done is not None:
                 self.publish_done(sim_ns)
-            if not isinstance(logic, SunSensorDevice):
+            # Image-driven devices promise once their images are in: the sun sensor after its
+            # sun image, the rig after the pair it asked for (it answers them on the bus).
+            waits_for_images = isinstance(logic, SunSensorDevice) or (
+                isinstance(logic, StereoDevice) and sim_ns in logic.exposed)
+            if not waits_for_images:
                 self.promise(sim_ns + self.frame_ns)
+
+    def on_stereo_image(self, img: Any) -> None:
+        """One rig camera's exposure arrives (camera A, then B, on one key)."""
+        with self.lock:
+            if isinstance(self.logic, StereoDevice):
+                self.send(self.logic.on_stereo_image(img.sim_time_ns, img.camera, img.image(),
+                                                     img.roi_x0, img.roi_y0, img.exposure_ns,
+                                                     img.frame_counter))
+            if img.camera == 1:
+                self.promise(img.sim_time_ns + self.frame_ns)
 
     def on_flash_image(self, img: Any) -> None:
         """A flash readout arrives (sun sensor in SUN_AND_FLASH mode)."""
@@ -256,6 +284,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ShutterFrames,
         ShutterPattern,
         ShutterSamples,
+        StereoImage,
         SunSensorImage,
         WireFormatError,
         clock_key,
@@ -282,6 +311,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             pub_act.put(Actuation(frame_ns, turning, step_deg).pack())
 
         def pack_effect(effect: Any) -> bytes:
+            if isinstance(effect, bytes):  # packed by the logic itself (the rig)
+                return effect
             if kind == "led":
                 return LedEmission(*effect).pack()
             if kind == "sunsensor":
@@ -335,7 +366,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return
             dev.on_shutter_rx(msg)
 
+        def on_stereo(sample: Any) -> None:
+            try:
+                img = StereoImage.unpack(bytes(sample.payload))
+            except ValueError:
+                dev.malformed += 1
+                return
+            dev.on_stereo_image(img)
+
         subs = []
+        if kind == "stereo":
+            subs.append(session.declare_subscriber(key(run, "sense", sail, "stereo"), on_stereo))
         if kind == "shutter":
             subs.append(session.declare_subscriber(key(run, "sense", sail, "shutter"),
                                                    on_shutter))

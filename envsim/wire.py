@@ -237,3 +237,8 @@ from envsim.messages_shutter import (  # noqa: E402
 
 __all__ += ["UNTIL_FURTHER_NOTICE", "FlashImage", "FlashSensorConfig", "LedEmission",
             "ShutterBits", "ShutterFrames", "ShutterPattern", "ShutterSamples"]
+
+# The stereo camera rig's messages.
+from envsim.messages_stereo import StereoImage, StereoRigState  # noqa: E402
+
+__all__ += ["StereoImage", "StereoRigState"]

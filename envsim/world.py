@@ -39,7 +39,8 @@ from envsim.messages import (
     WorldStatus,
 )
 from envsim.messages_optical import FlashImage, FlashSensorConfig, LedEmission
-from envsim.optical import Emitter, OpticalBody, flashes_seen
+from envsim.messages_stereo import StereoImage, StereoRigState
+from envsim.optical import Emitter, OpticalBody, flashes_seen, inertial_from_body, on_intervals
 from envsim.physics import drag_lift_components, light_accel, light_coefficients
 from envsim.render.flashes import (
     FlashModeParams,
@@ -47,6 +48,7 @@ from envsim.render.flashes import (
     flash_image_message,
     render_seen_flashes,
 )
+from envsim.render.stereo import Asteroid, Led, RigPose, SailMirror, StereoScene, render_rig
 from envsim.render.sunsensor import (
     SunSensorParams,
     render_sun_sensor,
@@ -72,11 +74,13 @@ class SailSpec:
 
 @dataclass(frozen=True)
 class BallSpec:
-    """An asteroid ball (gravity only)."""
+    """An asteroid ball (gravity only); seen by cameras as a sphere of ``radius_m``."""
 
     name: str
     r_au: float = 1.0
     phase_deg: float = 0.0
+    radius_m: float = 20.0
+    geometric_albedo: float = 0.15
 
 
 @dataclass(frozen=True)
@@ -149,6 +153,10 @@ class World:
         self.flash_rngs = [np.random.default_rng([cfg.seed, i, 1]) for i in range(n)]
         self._flash_bg: dict[int, tuple[Any, Any]] = {}
         self.flash_mode = FlashModeParams()
+        # The stereo rigs: each one's latest pose and request, its noise, its pair count.
+        self.rig_state: list[StereoRigState | None] = [None] * n
+        self.stereo_rngs = [np.random.default_rng([cfg.seed, i, 2]) for i in range(n)]
+        self.stereo_pairs = [0] * n
 
     @property
     def t_ns(self) -> int:
@@ -163,6 +171,11 @@ class World:
             render_sun_sensor(np.array([0.0, 0.0, 1.0]), IRRADIANCE_1AU_W_M2,
                               sun_angular_radius_rad(1.0), self.sun_params[0],
                               np.random.default_rng(0))
+        rigs = [i for i, s in enumerate(self.cfg.sails) if "stereo" in s.devices]
+        if rigs:  # the rig's kernels compile on first use (a minute with a cold cache)
+            scene = StereoScene.at_distance((1.0, 0.0, 0.0), 1.0, asteroid=Asteroid(
+                (0.0, 0.0, 1000.0), (20.0, 20.0, 20.0)))
+            render_rig(scene, RigPose(0.0, 1.0, 0.0, 0.0), np.random.default_rng(0))
 
     def sun_direction_sensor(self, i: int) -> np.ndarray:
         """Unit vector to the sun in sail i's body frame (= its sun sensor's frame).
@@ -255,6 +268,56 @@ class World:
             start += c.period_ns
         return out
 
+    def set_rig_state(self, i: int, state: StereoRigState) -> None:
+        """Sail i's stereo rig: its pose and what it asks for in the frame of its time."""
+        self.rig_state[i] = state
+
+    def stereo_scene(self, i: int) -> StereoScene:
+        """What sail i's rig sees, in its body frame: the sun, the first ball as a sphere,
+        the other sails' films and lit LEDs."""
+        st = self.sim.state
+        to_body = inertial_from_body(OpticalBody.from_arrays(st.pos_m[i], st.attitude[i])).T
+        n_sails = len(self.cfg.sails)
+        asteroid = None
+        if self.cfg.balls:
+            b = self.cfg.balls[0]
+            asteroid = Asteroid(tuple(to_body @ (st.pos_m[n_sails] - st.pos_m[i])),
+                                (b.radius_m,) * 3, geometric_albedo=b.geometric_albedo)
+        mirrors, leds = [], []
+        t = self.t_ns
+        for j in range(n_sails):
+            if j == i:
+                continue
+            rel = tuple(to_body @ (st.pos_m[j] - st.pos_m[i]))
+            m_j = inertial_from_body(OpticalBody.from_arrays(st.pos_m[j], st.attitude[j]))
+            mirrors.append(SailMirror(rel, tuple(to_body @ m_j[:, 2])))
+            lit = sum(sum(iv.intensity_w_sr) for iv in on_intervals(self.led_emissions[j], t,
+                                                                    t + 1))
+            if lit > 0.0:
+                leds.append(Led(rel, lit))
+        r_au = float(np.linalg.norm(st.pos_m[i])) / self.sim.constants.au_m
+        return StereoScene.at_distance(tuple(self.sun_direction_sensor(i)), r_au,
+                                       asteroid=asteroid, leds=tuple(leds),
+                                       mirrors=tuple(mirrors))
+
+    def sense_stereo(self, i: int) -> list[StereoImage]:
+        """Sail i's rig pair for this frame, if its rig asked for one (A, then B)."""
+        rs = self.rig_state[i]
+        if rs is None or not rs.capture or rs.sim_time_ns != self.t_ns:
+            return []
+        pose = RigPose(rs.board_angle_deg, rs.board_length_m, rs.pan_a_deg, rs.pan_b_deg)
+        windows = tuple(None if w[2] == 0 else w for w in (rs.window_a, rs.window_b))
+        pair = render_rig(self.stereo_scene(i), pose, self.stereo_rngs[i],
+                          windows=windows, exposure_s=rs.exposure_ns / NS_PER_S)  # type: ignore[arg-type]
+        self.stereo_pairs[i] += 1
+        out = []
+        for camera, (frame, _truth) in enumerate(pair):
+            img = np.ascontiguousarray(frame.image, dtype="<u2")
+            out.append(StereoImage(self.t_ns, camera, rs.exposure_ns, self.stereo_pairs[i],
+                                   frame.roi_x0, frame.roi_y0, img.shape[1], img.shape[0],
+                                   frame.saturated_px, img.tobytes()))
+        return out
+
     def prune_emissions(self, before_ns: int) -> None:
         """Forget emissions that ended before ``before_ns`` (keep the last one before it)."""
         for es in self.led_emissions:
@@ -311,6 +374,7 @@ class World:
 EFFECT_DEVICES: dict[str, Callable[[World, int, bytes], None]] = {
     "led": lambda w, i, payload: w.add_emission(i, LedEmission.unpack(payload)),
     "sunsensor": lambda w, i, payload: w.set_flash_config(i, FlashSensorConfig.unpack(payload)),
+    "stereo": lambda w, i, payload: w.set_rig_state(i, StereoRigState.unpack(payload)),
 }
 
 
@@ -385,6 +449,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         effect_devices = [(s.name, k) for s in cfg.sails for k in s.devices
                           if k in EFFECT_DEVICES and (k != "sunsensor" or cfg.flash_link)]
+        pub_stereo = {s.name: session.declare_publisher(key(run, "sense", s.name, "stereo"))
+                      for s in cfg.sails if "stereo" in s.devices}
         # Flash readouts go on the sun sensor's own key, before its sun image: one key, one
         # order, so the device handles a frame's readouts before the frame's sun image.
         flash_to = {s.name for s in cfg.sails if "sunsensor" in s.devices and cfg.flash_link}
@@ -441,6 +507,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         for flash in world.sense_flashes(i, t - cfg.frame_ns, t):
                             pub_sense[s.name].put(flash.pack())
                 world.prune_emissions(t - cfg.frame_ns)
+            for i, s in enumerate(cfg.sails):
+                if s.name in pub_stereo:
+                    for simg in world.sense_stereo(i):
+                        pub_stereo[s.name].put(simg.pack())
             sun_truths = {}
             for i, s in enumerate(cfg.sails):
                 if s.name in pub_sense:

@@ -54,6 +54,9 @@ class Config:
     step_deg: float = 0.5
     led_beacon: bool = False  # light every LED at boot (a beacon for other sails)
     read_flashes: bool = False  # put the sun sensor in SUN_AND_FLASH mode at boot
+    stereo_track: bool = False  # set the stereo rig tracking (a = b) at boot
+    stereo_board_deg: float = 0.0  # … with its board turned this far about the sail normal
+    stereo_board_m: float = 1.0  # … and this long
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
@@ -151,6 +154,11 @@ class FlightSoftware:
         if self.config.read_flashes:
             out.append(self.codec.encode("SUN_ConfigCmd", Mode=2, FrameRate_Hz=10,
                                          FlashMinSnr_dB=10.0))
+        if self.config.stereo_track:
+            c = self.config
+            out.append(self.codec.encode("STR_BoardCmd", BoardAngle_deg=c.stereo_board_deg,
+                                         BoardLength_m=c.stereo_board_m))
+            out.append(self.codec.encode("STR_CameraCmd", Mode=2, PanA_deg=0.0, PanB_deg=0.0))
         if self.config.led_beacon:
             out.append(self.codec.encode("LED_Cmd", Mode=1, Pattern=0xFF, Intensity_pct=100.0,
                                          Duration_us=0))

@@ -12,11 +12,12 @@ Sections::
     [run]          name, duration_s, seed, time_mode (lockstep | realtime), realtime_factor,
                    frame_ms, deadline_ms, constants, integrator
     [bus]          bitrate, data_bitrate
-    [[ball]]       name, r_au, phase_deg
+    [[ball]]       name, r_au, phase_deg, radius_m, geometric_albedo
     [[sail]]       name, r_au, phase_deg, theta_deg, turn_step_deg, reflectivity,
                    clock_offset_s, clock_drift_ppm, devices = [...],
                    [sail.fsw] behaviour, theta_deg, start_s ...,
-                   [sail.sunsensor], [sail.actuator], [sail.clock], [sail.led] device parameters
+                   [sail.sunsensor], [sail.actuator], [sail.clock], [sail.led], [sail.stereo]
+                   device parameters
     [outputs]      candump, telemetry, report
     [[fault]]      kind, bus, start_s, end_s, ...   (see hil.faults)
 """
@@ -96,7 +97,7 @@ def _name(default: str | None = None) -> Field:
 
 
 FLOAT = (int, float)
-DEVICE_KINDS = ("sunsensor", "actuator", "clock", "led")
+DEVICE_KINDS = ("sunsensor", "actuator", "clock", "led", "stereo")
 DEFAULT_DEVICES = ("sunsensor", "actuator", "clock")
 BEHAVIOURS = ("hold-theta", "sun-track", "edge-on")
 
@@ -116,6 +117,13 @@ LED_SCHEMA: dict[str, Any] = {
                             "8 radiant intensities in W/sr at 100 %, each 0 … 1e4"),
     "failed_mask": _f(int, 0, 0, 255, unit="bit i set = LED i failed"),
 }
+STEREO_SCHEMA: dict[str, Any] = {
+    "board_length_m": _f(FLOAT, 1.0, 0.1, 20.0, unit="m, the baseline between the cameras"),
+    "latency_ms": _f(FLOAT, 20.0, 0.0, 900.0, unit="ms, exposure to CAN record"),
+    "exposure_us": _f(FLOAT, 200.0, 1.0, 1e6, unit="µs"),
+    "track_roi_px": Field(int, 0, False, lambda v: v == 0 or 16 <= v <= 480,
+                          "0 (full frames) or a tracking window of 16 … 480 px"),
+}
 CLOCK_SCHEMA: dict[str, Any] = {
     "beacon_ms": _f(int, 1000, 10, 1000, unit="ms"),
 }
@@ -131,6 +139,10 @@ FSW_SCHEMA: dict[str, Any] = {
                      "a command line as a list of strings (your flight software)"),
     "led_beacon": Field(bool, False),
     "read_flashes": Field(bool, False),
+    "stereo_track": Field(bool, False),
+    "stereo_board_deg": _f(FLOAT, 0.0, -180.0, 180.0, unit="deg, the rig's board about the "
+                                                           "sail normal, set at boot"),
+    "stereo_board_m": _f(FLOAT, 1.0, 0.1, 20.0, unit="m, the rig's baseline, set at boot"),
 }
 SAIL_SCHEMA: dict[str, Any] = {
     "name": _name(),
@@ -150,11 +162,14 @@ SAIL_SCHEMA: dict[str, Any] = {
     "actuator": ACTUATOR_SCHEMA,
     "clock": CLOCK_SCHEMA,
     "led": LED_SCHEMA,
+    "stereo": STEREO_SCHEMA,
 }
 BALL_SCHEMA: dict[str, Any] = {
     "name": _name(),
     "r_au": _f(FLOAT, 1.0, 0.0, 100.0, lo_open=True, unit="AU"),
     "phase_deg": _f(FLOAT, 0.0, -360.0, 360.0, unit="deg along the orbit"),
+    "radius_m": _f(FLOAT, 20.0, 0.0, 1e6, lo_open=True, unit="m, as cameras see it"),
+    "geometric_albedo": _f(FLOAT, 0.15, 0.0, 1.0),
 }
 FAULT_KINDS = ("drop", "corrupt", "delay", "duplicate", "babble", "stuck_dominant",
                "transceiver_off")
@@ -278,6 +293,10 @@ def _cross_checks(source: str, sc: dict[str, Any]) -> None:
             raise ScenarioError(source, f"sail[{i}].fsw.led_beacon",
                                 f"true, but the sail's devices are {sail['devices']}; "
                                 "expected 'led' among them")
+        if fsw["stereo_track"] and "stereo" not in sail["devices"]:
+            raise ScenarioError(source, f"sail[{i}].fsw.stereo_track",
+                                f"true, but the sail's devices are {sail['devices']}; "
+                                "expected 'stereo' among them")
         if fsw["read_flashes"] and "sunsensor" not in sail["devices"]:
             raise ScenarioError(source, f"sail[{i}].fsw.read_flashes",
                                 f"true, but the sail's devices are {sail['devices']}; "

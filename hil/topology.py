@@ -18,7 +18,8 @@ NS = 1_000_000_000
 # device never wakes for the rest of its bus's traffic.
 DEVICE_RX_IDS = {"sunsensor": (0x000, 0x0C0), "actuator": (0x000, 0x0B0),
                  "clock": (0x000, 0x010), "led": (0x000, 0x0D0, 0x701),
-                 "shutter": (0x000, 0x0F0, 0x570, 0x571, 0x701)}
+                 "shutter": (0x000, 0x0F0, 0x570, 0x571, 0x701),
+                 "stereo": (0x000, 0x0E0, 0x0E1, 0x701)}
 
 
 def flash_link(sc: Scenario) -> bool:
@@ -48,7 +49,8 @@ def world_config(sc: Scenario, run: str, endpoint: str) -> dict[str, Any]:
              "devices": list(s["devices"]), "sunsensor": {}}
             for s in sc.sails
         ],
-        "balls": [{"name": b["name"], "r_au": b["r_au"], "phase_deg": b["phase_deg"]}
+        "balls": [{"name": b["name"], "r_au": b["r_au"], "phase_deg": b["phase_deg"],
+                   "radius_m": b["radius_m"], "geometric_albedo": b["geometric_albedo"]}
                   for b in sc.data["ball"]],
         "duration_ns": round(r["duration_s"] * NS),
         "frame_ns": int(r["frame_ms"]) * 1_000_000,
@@ -109,6 +111,9 @@ def fsw_config(sc: Scenario, sail: dict[str, Any], run: str, endpoint: str) -> d
         "step_deg": sail["turn_step_deg"],
         "led_beacon": f["led_beacon"],
         "read_flashes": f["read_flashes"],
+        "stereo_track": f["stereo_track"],
+        "stereo_board_deg": f["stereo_board_deg"],
+        "stereo_board_m": f["stereo_board_m"],
     }
 
 

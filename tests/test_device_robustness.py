@@ -22,7 +22,7 @@ from flightsw.icd import Codec
 
 CLOCK = SailClockModel(offset_ns=5 * NS, drift_ppm=20.0)
 DB = load_database()
-KINDS = ("clock", "actuator", "sunsensor", "led", "shutter")
+KINDS = ("clock", "actuator", "sunsensor", "led", "shutter", "stereo")
 
 
 def _device(kind: str) -> DeviceNode:

@@ -7,6 +7,7 @@ Marked ``system``: each run starts an arbiter, a world, devices and flight softw
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import subprocess
 import sys
@@ -54,7 +55,7 @@ def test_flashes_are_seen_where_geometry_puts_them_and_runs_repeat(tmp_path: Pat
     assert len(headers) >= 60 and all(h["FlashCount"] == 1 for h in headers)
     assert len(flashes) == len(headers)
     frame_us = sorted({h["FrameTime_us"] for h in headers})
-    steps = {b - a for a, b in zip(frame_us, frame_us[1:], strict=False)}
+    steps = {b - a for a, b in itertools.pairwise(frame_us)}
     assert steps == {100_000}  # 100 ms of the follower's own clock between frames
     expected_db = 10.0 * math.log10(LEADER_BACK_FACE_W_SR / d_m**2)
     for fl in flashes:

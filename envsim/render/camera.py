@@ -575,12 +575,12 @@ def _fill_background(flat: np.ndarray, k0: int, cdf: np.ndarray, guide: np.ndarr
     for wi in range(whole):
         w = words[wi]
         for s in range(_PER_WORD):
-            b = np.int64(w & mask)
+            b = w & mask  # unsigned: a table index without wraparound checks
             w = w >> shift
             g = guide[b]
             m = wi * _PER_WORD + s
             flat[m] = k0 + g  # a placeholder where g < 0, replaced below
-            pending[n_pending] = m * _GUIDE_SIZE + b
+            pending[n_pending] = m * _GUIDE_SIZE + np.int64(b)
             n_pending += g < 0
     if whole < n_words:
         w = words[whole]
@@ -607,17 +607,22 @@ def _fill_normals(z: np.ndarray, n: int, words: np.ndarray, slow: np.ndarray,
     """``n`` standard normal deviates into ``z``: the ziggurat's fast path for a batch of
     32-bit halves, then the wedge and tail tests, with those same bits, for the 1.2 %
     that need them. ``words`` (≥ n/2) and ``slow`` (≥ n) are scratch."""
-    _fill_words(words, (n + 1) // 2, next_u64, state)
+    n_words = (n + 1) // 2
+    _fill_words(words, n_words, next_u64, state)
     n_slow = 0
-    for i in range(n):
-        w = words[i >> 1] >> np.uint64(32 * (i & 1))
-        layer = np.int64(w & np.uint64(0xFF))
-        x = float(np.int64((w >> np.uint64(9)) & np.uint64(0x7FFFFF))) * (
-            1.0 / 8388608.0) * _ZIG_X[layer]
-        z[i] = -x if (w >> np.uint64(8)) & np.uint64(1) else x
-        if x >= _ZIG_X[layer + 1]:  # 1.2 % of them: a predictable branch
-            slow[n_slow] = i
-            n_slow += 1
+    for k in range(n_words):
+        for h in range(2):
+            i = 2 * k + h
+            if i >= n:
+                break
+            w = words[k] >> np.uint64(32 * h)
+            layer = w & np.uint64(0xFF)  # unsigned: no wraparound checks on the tables
+            x = float(np.int64((w >> np.uint64(9)) & np.uint64(0x7FFFFF))) * (
+                1.0 / 8388608.0) * _ZIG_X[layer]
+            z[i] = -x if (w >> np.uint64(8)) & np.uint64(1) else x
+            if x >= _ZIG_X[layer + np.uint64(1)]:  # 1.2 % of them: a predictable branch
+                slow[n_slow] = i
+                n_slow += 1
     for k in range(n_slow):
         i = slow[k]
         z[i] = _zig32(words[i >> 1] >> np.uint64(32 * (i & 1)), next_u64, state)
@@ -657,8 +662,10 @@ def _cf_span(flat: np.ndarray, start: int, mean: np.ndarray, m0: int, n: int,
     ``z``; contiguous, so that it vectorises. Returns how many reached the ADC's top."""
     r2 = read_e * read_e
     top = 0
+    src = mean[m0:m0 + n]  # slices indexed by range counters: no wraparound checks
+    dst = flat[start:start + n]
     for k in range(n):
-        lk = max(mean[m0 + k], 0.0) + lam_b
+        lk = max(src[k], 0.0) + lam_b
         s2 = lk + r2
         s = math.sqrt(s2)
         skew = lk / (s2 * s)
@@ -669,7 +676,7 @@ def _cf_span(flat: np.ndarray, start: int, mean: np.ndarray, m0: int, n: int,
              - skew * skew * zk * (2.0 * z2 - 5.0) * (1.0 / 36.0))
         dn = min(max(math.floor((lk + s * w) * inv_gain + bias + 0.5), 0.0), adc_max)
         top += dn >= adc_max
-        flat[start + k] = np.uint16(dn)
+        dst[k] = np.uint16(dn)
     return top
 
 
@@ -769,6 +776,7 @@ def _expose_kernel(image: np.ndarray, win_x0: int, win_y0: int, data: np.ndarray
         # and dark charge are independent Poisson processes; their sum is one).
         # λ + 10 √λ < full well  ⟺  λ < (√(25 + full well) − 5)²: the full well cannot clip
         cf_max = (math.sqrt(25.0 + full_well) - 5.0) ** 2
+        clip_at = cf_max - lam_b  # a mean from which the full well may clip
         smooth = read_e >= _READ_SMOOTH_E
         z, words, slow = scratch[3], scratch[5], scratch[6]
         top_bg = k0 + cdf.size - 1 >= adc_max
@@ -779,6 +787,15 @@ def _expose_kernel(image: np.ndarray, win_x0: int, win_y0: int, data: np.ndarray
             for i in range(max(py0, win_y0), min(py0 + ph, win_y0 + rows)):
                 base = off + (i - py0) * pw - px0
                 row = (i - win_y0) * cols - win_x0
+                # counts, not a max: integer sums vectorise, and NaN compares false
+                lit = 0
+                big = 0
+                seg = data[base + j_lo:base + j_hi]  # range-indexed: no wraparound checks
+                for k in range(seg.size):
+                    lit += seg[k] > 0.0
+                    big += seg[k] >= clip_at
+                if lit == 0:  # most rows are dark
+                    continue
                 a = j_lo
                 while a < j_hi and not data[base + a] > 0.0:
                     a += 1
@@ -786,12 +803,7 @@ def _expose_kernel(image: np.ndarray, win_x0: int, win_y0: int, data: np.ndarray
                 while b >= a and not data[base + b] > 0.0:
                     b -= 1
                 # the span from the first to the last lit pixel, drawn in place
-                fast = smooth
-                if fast:
-                    peak = 0.0
-                    for j in range(a, b + 1):
-                        peak = max(peak, data[base + j])
-                    fast = peak + lam_b < cf_max
+                fast = smooth and big == 0
                 if fast:
                     if top_bg:
                         for j in range(a, b + 1):
