@@ -164,35 +164,66 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-RENDER_TARGET_US = {"sunsensor": 200.0}  # render + on-board processing, per frame
+RENDER_TARGET_MS = {"sunsensor": 0.2, "stereo": 2.0}  # render + on-board processing, per frame
 
 
-def run_render() -> dict[str, float | None]:
-    """Sun-sensor frame: render (the world's) and on-board processing (the device's), µs.
+def run_render() -> dict[str, object]:
+    """Every sensor's frame at its default resolution: render (the world's) and on-board
+    processing (the device's), ms, and the bulk link's rates.
 
     The benchmark measures both sides in one process, as the sensor issue asks, so it is
-    the one envsim module that reaches into ``devices`` (lazily, here only).
+    the one envsim module that reaches into ``devices`` and the bench's sensor checks
+    (lazily, here only).
     """
     import functools
 
+    from devices.stereo_optics import StereoDatasheet, process_camera_frame
     from devices.sunsensor_optics import SunSensorDatasheet, process_sensor_frame
+    from envsim.render.stereo import bench_stereo
     from envsim.render.sunsensor import bench_sunsensor
+    from hil.optical_check import bench_flashes
+    from hil.shutter_check import bench_shutter
 
-    process = functools.partial(process_sensor_frame, datasheet=SunSensorDatasheet())
-    return bench_sunsensor(process)
+    sun = bench_sunsensor(functools.partial(process_sensor_frame,
+                                            datasheet=SunSensorDatasheet()))
+    stereo = bench_stereo(functools.partial(process_camera_frame, datasheet=StereoDatasheet()))
+    shutter = bench_shutter(n_frames=1000)
+    shutter.pop("link", None)
+    return {"sunsensor_us": sun, "stereo_ms": stereo, "flash_ms": bench_flashes(n_frames=200),
+            "shutter": shutter}
 
 
-def _render_report(res: dict[str, float | None]) -> str:
-    def us(key: str) -> str:
-        v = res.get(key)
-        return "—" if v is None else f"{v:.1f} µs"
+def _render_report(res: dict[str, object]) -> str:
+    sun: dict[str, float | None] = res["sunsensor_us"]  # type: ignore[assignment]
+    st: dict[str, float | None] = res["stereo_ms"]  # type: ignore[assignment]
+    fl: dict[str, float] = res["flash_ms"]  # type: ignore[assignment]
+    sh: dict[str, float] = res["shutter"]  # type: ignore[assignment]
 
+    def v(d: dict[str, float | None], key: str, unit: str, scale: float = 1.0) -> str:
+        x = d.get(key)
+        return "—" if x is None else f"{x * scale:.3g} {unit}"
+
+    total = [st.get(k) for k in ("render_cpu_ms", "process_cpu_ms")]
+    roi = [st.get(k) for k in ("render_roi_cpu_ms", "process_roi_cpu_ms")]
+    tot = f"{sum(total):.2f} ms" if None not in total else "—"  # type: ignore[arg-type]
+    tot_roi = f"{sum(roi):.2f} ms" if None not in roi else "—"  # type: ignore[arg-type]
     return "\n".join([
-        "envsim render benchmark (one core, default sensor, 32×32-px window at 1 AU)",
-        f"  sun sensor render:     {us('render_us')} per frame (at the field's edge, 59°: "
-        f"{us('render_edge_us')}); target ≤ {RENDER_TARGET_US['sunsensor']:.0f} µs",
-        f"  on-board processing:   {us('process_us')} per frame; target ≤ "
-        f"{RENDER_TARGET_US['sunsensor']:.0f} µs",
+        "envsim render benchmark (one core; render = the world's, processing = the device's)",
+        f"  sun sensor, 32×32 window at 1 AU: render {v(sun, 'render_us', 'µs')} (59° off "
+        f"axis: {v(sun, 'render_edge_us', 'µs')}), processing {v(sun, 'process_us', 'µs')};"
+        f" target ≤ {RENDER_TARGET_MS['sunsensor'] * 1e3:.0f} µs each",
+        f"  stereo camera, 640×480 full frame: render {v(st, 'render_cpu_ms', 'ms')} + "
+        f"processing {v(st, 'process_cpu_ms', 'ms')} = {tot} CPU (wall "
+        f"{v(st, 'render_ms', 'ms')} + {v(st, 'process_ms', 'ms')}); target ≤ "
+        f"{RENDER_TARGET_MS['stereo']:.0f} ms",
+        f"  stereo camera, 128×128 tracking window: {tot_roi} CPU",
+        f"  sun sensor flash frame ({fl['leds']:.0f} LEDs in view): render "
+        f"{fl['render_ms']:.3f} ms, detection {fl['detect_ms']:.3f} ms; glare statistics "
+        f"{fl['background_ms']:.1f} ms once per attitude",
+        f"  shutter bank, {sh['window_px']:.0f}-px window at {sh['camera_fps']:.0f} frame/s: "
+        f"render {sh['render_ms_per_frame']:.3f} ms, decode {sh['decode_ms_per_frame']:.3f} "
+        f"ms per frame ({sh['realtime_factor_render_decode']:.2f}× real time); bit-level "
+        f"channel {sh['realtime_factor_bit_level']:.0f}× real time",
     ])
 
 

@@ -18,8 +18,9 @@ FORBIDDEN = {
 # devices may use envsim's wire module only, never physics or rendering internals
 DEVICES_MAY_USE_FROM_ENVSIM = {"envsim.wire", "envsim"}
 # The render benchmark times the world's renderer and the device's on-board processing in
-# one process, as the sensor issue asks: the one envsim module allowed to reach devices.
-EXEMPT = {("envsim", "envsim/bench.py", "devices")}
+# one process, as the sensor issue asks: the one envsim module allowed to reach devices
+# (and the bench's sensor checks in hil, which pair the two the same way).
+EXEMPT = {("envsim", "envsim/bench.py", "devices"), ("envsim", "envsim/bench.py", "hil")}
 
 
 def _imports(path: Path) -> list[str]:
