@@ -380,6 +380,8 @@ def _render_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=".", metavar="DIR", help="folder for the PNG and JSON")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field (repeatable)")
+    p.add_argument("--pose", action="append", default=[], metavar="KEY=VALUE",
+                   help="the stereo rig's pose: board_deg, board_m, pan_a_deg, pan_b_deg")
 
 
 def _render(args: argparse.Namespace) -> int:
@@ -393,8 +395,19 @@ def _render(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"hil render: {exc}", file=sys.stderr)
         return 2
+    opts: dict[str, float] = {}
+    for item in args.pose:
+        k, sep, v = item.partition("=")
+        try:
+            if not sep or k not in ("board_deg", "board_m", "pan_a_deg", "pan_b_deg"):
+                raise ValueError
+            opts[k] = float(v)
+        except ValueError:
+            print(f"hil render: --pose {item!r}: expected KEY=NUMBER with KEY one of board_deg, "
+                  "board_m, pan_a_deg, pan_b_deg", file=sys.stderr)
+            return 2
     try:
-        rendered, common = render(sc, args.sail, args.device, args.at)
+        rendered, common = render(sc, args.sail, args.device, args.at, opts)
     except HilError as exc:
         print(f"hil render: {exc}", file=sys.stderr)
         return 2

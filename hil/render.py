@@ -9,7 +9,9 @@ the sensor's parameters and the geometry. An 8-bit ``*-preview.png`` stretched f
 dark level to the brightest pixel is written for eyes.
 
 Renderers are found by device name in :data:`RENDERERS`; ``flash`` is the sun sensor's
-flash mode (every LED of every other sail lit, since no flight software runs).
+flash mode (every LED of every other sail lit, since no flight software runs);
+``stereo-a`` and ``stereo-b`` are the rig's cameras at its power-on pose (board at 0°,
+pans 0, 1 m: both look along body +y, in the sail's plane), or the pose ``--pose`` gives.
 """
 
 from __future__ import annotations
@@ -61,7 +63,8 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def _sunsensor(world: World, i: int, rng: np.random.Generator) -> Rendered:
+def _sunsensor(world: World, i: int, rng: np.random.Generator, opts: dict[str, float]
+               ) -> Rendered:
     params = world.sun_params[i]
     r_au = float(np.linalg.norm(world.sim.state.pos_m[i])) / world.sim.constants.au_m
     d = world.sun_direction_sensor(i)
@@ -77,7 +80,8 @@ def _sunsensor(world: World, i: int, rng: np.random.Generator) -> Rendered:
     })
 
 
-def _flash(world: World, i: int, rng: np.random.Generator) -> Rendered:
+def _flash(world: World, i: int, rng: np.random.Generator, opts: dict[str, float]
+           ) -> Rendered:
     """The sun sensor's flash mode (10 Hz frames), every other sail's LEDs all lit."""
     from envsim.messages_optical import UNTIL_FURTHER_NOTICE, LedEmission
     from envsim.optical import Emitter, OpticalBody, flashes_seen
@@ -120,16 +124,41 @@ def _flash(world: World, i: int, rng: np.random.Generator) -> Rendered:
     })
 
 
-RENDERERS: dict[str, Callable[[World, int, np.random.Generator], Rendered]] = {
+def _stereo(world: World, i: int, rng: np.random.Generator, opts: dict[str, float],
+            camera: int) -> Rendered:
+    """One camera of the stereo rig, whole frame, at the pose of ``opts`` (board_deg,
+    board_m, pan_a_deg, pan_b_deg; default the power-on pose: 0°, 1 m, 0, 0)."""
+    from envsim.render.stereo import RigPose, render_rig, rig_cameras
+
+    pose = RigPose(opts.get("board_deg", 0.0), opts.get("board_m", 1.0),
+                   opts.get("pan_a_deg", 0.0), opts.get("pan_b_deg", 0.0))
+    frame, truth = render_rig(world.stereo_scene(i), pose, rng)[camera]
+    cam = rig_cameras(pose)[camera]
+    return Rendered(frame.image, cam.bit_depth, {
+        "camera": "AB"[camera],
+        "pose": pose,
+        "exposure_s": frame.exposure_s,
+        "saturated_px": frame.saturated_px,
+        "scene": truth.to_dict(),
+        "camera_params": cam,
+    })
+
+
+Renderer = Callable[[World, int, np.random.Generator, dict[str, float]], Rendered]
+RENDERERS: dict[str, Renderer] = {
     "sunsensor": _sunsensor,
     "flash": _flash,
+    "stereo-a": lambda w, i, rng, opts: _stereo(w, i, rng, opts, 0),
+    "stereo-b": lambda w, i, rng, opts: _stereo(w, i, rng, opts, 1),
 }
-# Renderers of a device's other mode: the device the sail must carry.
-CARRIER = {"flash": "sunsensor"}
+# Renderers of a device's other mode or part: the device the sail must carry.
+CARRIER = {"flash": "sunsensor", "stereo-a": "stereo", "stereo-b": "stereo"}
 
 
-def render(sc: Scenario, sail: str, device: str, at_s: float) -> tuple[Rendered, dict[str, Any]]:
-    """Render ``device`` of ``sail`` (name or index) at ``at_s`` sim seconds.
+def render(sc: Scenario, sail: str, device: str, at_s: float,
+           opts: dict[str, float] | None = None) -> tuple[Rendered, dict[str, Any]]:
+    """Render ``device`` of ``sail`` (name or index) at ``at_s`` sim seconds; ``opts`` are
+    the renderer's own settings (the rig's pose for ``stereo-a``/``stereo-b``).
 
     Returns the image and the sidecar's common part (sail, device, time, body state).
     """
@@ -157,7 +186,7 @@ def render(sc: Scenario, sail: str, device: str, at_s: float) -> tuple[Rendered,
     world.sim.step(int(steps))
     seed = int(sc.data["run"]["seed"])
     rng = np.random.default_rng([seed, i, world.t_ns])  # one image, one stream: reproducible
-    out = RENDERERS[device](world, i, rng)
+    out = RENDERERS[device](world, i, rng, dict(opts or {}))
     st = world.sim.state
     common = {
         "sail": sail,

@@ -73,3 +73,24 @@ def test_flash_frame_shows_the_leds_with_the_photon_budget_by_hand(distance_km: 
     w = np.clip(box - bias, 0.0, None)
     w[w < 20.0] = 0.0
     assert 637 + (w * xs).sum() / w.sum() == pytest.approx(647.5, abs=0.05)  # on the boresight
+
+
+def test_stereo_camera_sees_the_ball_at_the_size_its_distance_gives(tmp_path: Path) -> None:
+    scenario = str(ROOT / "scenarios" / "stereo-ranging.toml")
+    pan = math.degrees(math.atan(0.5 / 1000.0))  # camera A, 0.5 m off the centre line
+    assert main(["render", scenario, "--sail", "0", "--device", "stereo-a", "--at", "0",
+                 "--pose", "board_deg=90", "--pose", f"pan_a_deg={pan}",
+                 "--out", str(tmp_path)]) == 0
+    meta = json.loads((tmp_path / "sail0-stereo-a-0s.json").read_text())
+    img = cv2.imread(str(tmp_path / meta["image"]), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    assert img.shape == (480, 640)
+    # Independent truth: a 20 m sphere at 1 km (less the 0.5 m baseline offset) subtends
+    # a disk of radius f R / sqrt(Z² − R²) px, fully lit (the sun is behind the camera).
+    z_m, r_m, f_px = math.hypot(1000.0, 0.5), 20.0, 1663.0
+    radius_px = f_px * r_m / math.sqrt(z_m**2 - r_m**2)
+    dark = float(img[:100, :100].mean())
+    lit = img > dark + 0.5 * (float(np.percentile(img, 99.9)) - dark)
+    assert math.sqrt(lit.sum() / math.pi) == pytest.approx(radius_px, rel=0.03)
+    ys, xs = np.nonzero(lit)
+    assert xs.mean() == pytest.approx(319.5, abs=0.5) and ys.mean() == pytest.approx(239.5,
+                                                                                    abs=0.5)
