@@ -72,7 +72,9 @@ def test_three_processes_agree_on_one_order(
     for i in range(3):
         assert [s for j, s in logs[0] if j == i] == list(range(count)), "per-node FIFO"
     switches = sum(1 for a, b in itertools.pairwise(logs[0]) if a[0] != b[0])
-    assert switches > count, "the senders' frames were interleaved on the wire"
+    # One sender after the other would give 2 switches; interleaved senders give hundreds
+    # (on a loaded machine they run in bursts of a few frames, so not one per frame).
+    assert switches > 100, "the senders' frames were interleaved on the wire"
     stats = arb.stats("sail0")
     assert stats["frames_delivered"] == 3 * count
     assert stats["rejected_total"] == 0
