@@ -77,6 +77,7 @@ import numpy as np
 from numba import njit
 
 from envsim import EnvsimError
+from envsim.render.sunsensor import _ZIG_F, _ZIG_R, _ZIG_X
 
 __all__ = [
     "CameraConfigError",
@@ -347,26 +348,7 @@ def _u53(next_u64: Any, state: int) -> float:
     return float(np.int64(next_u64(state) >> np.uint64(11))) * (1.0 / 9007199254740992.0)
 
 
-def _ziggurat_tables() -> tuple[np.ndarray, np.ndarray]:
-    """Marsaglia & Tsang's ziggurat (2000) for f(x) = exp(−x²/2) with 256 layers, bottom up.
-
-    Layer 0 is the base strip (the rectangle under f(r) plus the tail beyond r); layer
-    i ≥ 1 is the rectangle of width x[i] between the heights f(x[i]) and f(x[i+1]). All have
-    the area v. Returns (x, f(x)), each of length 257 (x[256] = 0).
-    """
-    layers = 256
-    r, v = 3.6541528853610088, 0.00492867323399  # their constants for 256 layers
-    x = np.empty(layers + 1)
-    x[0] = v / math.exp(-0.5 * r * r)
-    x[1] = r
-    for i in range(1, layers - 1):
-        x[i + 1] = math.sqrt(-2.0 * math.log(v / x[i] + math.exp(-0.5 * x[i] * x[i])))
-    x[layers] = 0.0
-    return x, np.exp(-0.5 * x * x)
-
-
-_ZIG_X, _ZIG_F = _ziggurat_tables()
-_ZIG_R = float(_ZIG_X[1])
+# Marsaglia & Tsang's 256-layer ziggurat: the sun sensor's tables, shared.
 
 
 @_jit
