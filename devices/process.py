@@ -303,9 +303,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with zenoh.open(zenoh_config(connect=[cfg["endpoint"]], mode="client")) as session, \
             can.Bus(**cfg["bus"]) as bus:
-        pub_act = session.declare_publisher(key(run, "act", sail, "actuator"))
-        # Effects and their done mark on one key: zenoh keeps one publisher's order.
-        pub_effect = session.declare_publisher(key(run, "act", sail, kind))
+        # The world waits for these (lockstep): never dropped (zenoh's default drops under
+        # load). Effects and their done mark go on one key: zenoh keeps one publisher's order.
+        pub_act = session.declare_publisher(
+            key(run, "act", sail, "actuator"), congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE)
+        pub_effect = session.declare_publisher(
+            key(run, "act", sail, kind), congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE)
 
         def publish_actuation(frame_ns: int, turning: int, step_deg: float) -> None:
             pub_act.put(Actuation(frame_ns, turning, step_deg).pack())
