@@ -23,17 +23,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from envsim import WireFormatError
+from envsim.messages import _check_header
 
 __all__ = ["StereoImage", "StereoRigState"]
-
-
-def _check_header(payload: bytes, kind: int, version: int, name: str) -> None:
-    if len(payload) < 2:
-        raise WireFormatError(f"{name}: payload of {len(payload)} bytes is too short")
-    if payload[0] != kind:
-        raise WireFormatError(f"{name}: message kind 0x{payload[0]:02X}, expected 0x{kind:02X}")
-    if payload[1] != version:
-        raise WireFormatError(f"{name}: schema version {payload[1]}, this code reads {version}")
 
 
 @dataclass(frozen=True)
