@@ -7,6 +7,7 @@ Subcommands (``hil <command> --help`` for each)::
     hil candump CHANNEL [-l FILE] [-n COUNT]
     hil cansend CHANNEL 123#DEADBEEF
     hil bridge CHANNEL --to socketcan:vcan0
+    hil report RUN_DIR [--no-animation]
 
 ``canbus`` hosts the arbiter of one or more virtual CAN buses and prints the
 ``CAN_CONFIG`` to export; ``candump`` and ``cansend`` behave like can-utils' tools on such a
@@ -323,6 +324,8 @@ def _run_args(p: argparse.ArgumentParser) -> None:
                    help="override a scenario field, e.g. --set run.duration_s=60 (repeatable)")
     p.add_argument("--realtime", type=float, metavar="FACTOR",
                    help="real-time mode at FACTOR × the wall clock instead of lockstep")
+    p.add_argument("--no-report", action="store_true",
+                   help="do not write report.html and its plots at the end of the run")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -365,6 +368,17 @@ def _run(args: argparse.Namespace) -> int:
               f"estimates: θ rms error {th['rms'] if th else float('nan'):.4f}° (reported "
               f"in 0.005° steps), sun distance rms error "
               f"{dist['rms'] if dist else float('nan'):.1e} AU", file=sys.stderr)
+    if not args.no_report and sc.data["outputs"].get("report", True):
+        # A failed run's report is the most useful one; a report error never changes the
+        # run's status.
+        from hil.report import build_report
+
+        try:
+            page = build_report(out)
+        except Exception as exc:
+            print(f"hil run: warning: no report: {exc}", file=sys.stderr)
+        else:
+            print(f"hil run: report {page}", file=sys.stderr)
     return status
 
 
@@ -445,10 +459,35 @@ def _bridge(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- report ---------------------------------------------------------------------------------
+
+
+def _report_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder written by `hil run`")
+    p.add_argument("--no-animation", action="store_true",
+                   help="plots and page only, no animation (faster)")
+
+
+def _report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hil.report import ReportError, build_report
+
+    try:
+        page = build_report(Path(args.run_dir), animation=not args.no_animation)
+    except ReportError as exc:
+        print(f"hil report: {exc}", file=sys.stderr)
+        return 2
+    print(page)
+    return 0
+
+
 COMMANDS: list[Command] = [
     Command("run", "run a scenario: every process real, a run folder written", _run_args, _run),
     Command("render", "render one sensor image of a scenario, with its truth sidecar",
             _render_args, _render),
+    Command("report", "plots, an animation and one HTML page of a run folder", _report_args,
+            _report),
     Command("canbus", "host the arbiter of virtual CAN buses", _canbus_args, _canbus),
     Command("candump", "print or log the frames of a bus (candump log format)", _candump_args,
             _candump),

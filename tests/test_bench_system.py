@@ -80,7 +80,7 @@ def test_same_scenario_and_seed_give_byte_identical_outputs(tmp_path: Path) -> N
     outs = []
     for i in range(2):
         out = tmp_path / f"run{i}"
-        subprocess.run([sys.executable, "-m", "hil", "run", DEMO, "--set",
+        subprocess.run([sys.executable, "-m", "hil", "run", DEMO, "--no-report", "--set",
                         "run.duration_s=25", "--out", str(out)], check=True, timeout=240,
                        stdin=subprocess.DEVNULL, capture_output=True)
         outs.append(out)
@@ -104,7 +104,7 @@ def test_a_killed_process_is_reported_and_nothing_is_left_behind(hil_bench) -> N
 
 def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "hil", "run", SINGLE, "--set",
+    proc = subprocess.Popen([sys.executable, "-m", "hil", "run", SINGLE, "--no-report", "--set",
                              "run.duration_s=100000", "--out", str(out)],
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)

@@ -25,7 +25,7 @@ LEADER_BACK_FACE_W_SR = 4 * 1.0  # four LEDs face the follower, 1 W/sr each at 1
 
 
 def _run(out: Path, duration_s: int) -> None:
-    subprocess.run([sys.executable, "-m", "hil", "run", SCENARIO, "--set",
+    subprocess.run([sys.executable, "-m", "hil", "run", SCENARIO, "--no-report", "--set",
                     f"run.duration_s={duration_s}", "--out", str(out)], check=True, timeout=240,
                    stdin=subprocess.DEVNULL, capture_output=True)
 

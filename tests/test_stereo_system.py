@@ -25,7 +25,8 @@ BASELINE_M, FOCAL_PX = 1.0, 1663.0
 
 
 def _run(out: Path) -> None:
-    subprocess.run([sys.executable, "-m", "hil", "run", SCENARIO, "--out", str(out)],
+    subprocess.run([sys.executable, "-m", "hil", "run", SCENARIO, "--no-report", "--out",
+                    str(out)],
                    check=True, timeout=400, stdin=subprocess.DEVNULL, capture_output=True)
 
 
