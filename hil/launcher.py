@@ -411,7 +411,7 @@ class Run(Launcher):
         from devices.icd import load_database
         from envsim.constants import get_constants
         from envsim.wire import WorldStatus, free_tcp_port, key, new_run_id, zenoh_config
-        from hil.vcan.wire import node_token_wildcard, rx_key
+        from hil.vcan.wire import log_key, node_token_wildcard
 
         self.out.mkdir(parents=True, exist_ok=True)
         cfg_dir, log_dir = self.out / "config", self.out / "logs"
@@ -471,7 +471,7 @@ class Run(Launcher):
                 for sail in self.sc.sails:
                     ch = sail["name"]
                     subs.append(session.declare_subscriber(
-                        rx_key(self.run_id, ch), self._rx_handler(ch)))
+                        log_key(self.run_id, ch), self._rx_handler(ch)))
                     subs.append(session.liveliness().declare_subscriber(
                         node_token_wildcard(self.run_id, ch), on_token, history=True))
                 procs = processes(self.sc, self.run_id, self.endpoint)

@@ -80,26 +80,34 @@ from hil.vcan import bits
 from hil.vcan.wire import (
     KIND_BARRIER,
     KIND_IDLE,
+    KIND_SUBSCRIBE,
     KIND_TX_AT,
     NEVER_NS,
+    ROUTE_OWN,
     Barrier,
     BusEvent,
+    CanFilter,
     EventKind,
     Idle,
     Mode,
+    Subscribe,
     TxBatch,
     arbiter_token_key,
     fault_key,
+    filters_match,
+    log_key,
+    node_rx_key,
     node_token_wildcard,
     pack_rx_batch,
     pack_stats,
+    parse_node_token,
     rx_key,
     stats_key,
     tx_wildcard,
     unpack_fault_rule,
     unpack_tx_at,
 )
-from hil.vcan.wire_model import Frame, SubmitStatus, WireModel
+from hil.vcan.wire_model import Delivery, Frame, SubmitStatus, WireModel
 
 __all__ = ["Arbiter", "ArbiterConfig", "main"]
 
@@ -115,6 +123,8 @@ _PORT_ATTEMPTS = 8
 _BARRIER_KIND = bytes((KIND_BARRIER,))
 _TX_AT_KIND = bytes((KIND_TX_AT,))
 _IDLE_KIND = bytes((KIND_IDLE,))
+_SUBSCRIBE_KIND = bytes((KIND_SUBSCRIBE,))
+LOG_FLUSH_DELIVERIES = 4096  # lockstep: publish the log early if a frame brings this many
 _PR_SET_TIMERSLACK = 29  # linux/prctl.h
 
 
@@ -217,6 +227,44 @@ class _NodeCounters:
     rejected: Counter[str] = field(default_factory=Counter)
 
 
+@dataclass(slots=True)
+class _Route:
+    """Where an attached node reads, and what it takes (see :mod:`hil.vcan.wire`, Routes).
+
+    Until an ``own`` node's first ``Subscribe`` the arbiter sends it every delivery, its
+    echo included: more than it keeps, never less.
+    """
+
+    session_id: str
+    own: bool  # its own stream (else the bus's rx stream, every delivery)
+    key: str  # its own stream's key (events addressed to it go there when own)
+    filters: tuple[CanFilter, ...] | None = None
+    receive_own: bool = True
+    want_time: bool = False
+    last_seq: int = -1  # seq of the last delivery it was sent: lockstep, it owes an Idle
+    _takes: dict[tuple[int, bool], bool] = field(default_factory=dict)
+
+    def takes(self, d: Delivery, name: str) -> bool:
+        """Whether the node keeps delivery ``d`` (HilBus applies the same rules)."""
+        if d.to is not None:
+            return d.to == name
+        if d.sender == name and not self.receive_own:
+            return False
+        f = d.frame
+        if f.is_error_frame or self.filters is None:
+            return True
+        k = (f.arbitration_id, f.is_extended)
+        hit = self._takes.get(k)
+        if hit is None:
+            hit = self._takes[k] = filters_match(self.filters, *k)
+        return hit
+
+    def subscribe(self, sub: Subscribe) -> None:
+        self.filters, self.receive_own = sub.filters, sub.receive_own
+        self.want_time = self.want_time or sub.want_time
+        self._takes.clear()
+
+
 class _Bus:
     """One channel: its wire model, its tx thread and its scheduler thread."""
 
@@ -234,9 +282,11 @@ class _Bus:
         )
         self.lock = threading.Lock()  # guards the model and everything below
         self.wake = threading.Event()
-        self.events: list[BusEvent] = []
+        # Events to publish, each with its destination: a node's own key, or None for the
+        # bus's rx stream. Every event also goes to the log.
+        self.events: list[tuple[str | None, BusEvent]] = []
         self.node_ids: dict[str, int] = {}  # every name ever attached → its id (never reused)
-        self.attached: dict[str, str] = {}  # attached name → session id of its process
+        self.attached: dict[str, _Route] = {}  # attached name → its process and route
         self.counters: dict[str, _NodeCounters] = {}
         self.malformed_payloads = 0
         self.deliveries_published = 0
@@ -248,7 +298,9 @@ class _Bus:
         self.deadline_ns: int | None = None  # bus time the scheduler sleeps until (realtime)
         # Lockstep: per attached node, (next seq it has handled, its promise in bus time).
         self.idle: dict[str, tuple[int, int]] = {}
-        self.next_seq = 0  # seq of the next delivery to be published
+        self.last_time_ns = -1  # lockstep: the last TIME event's bus time
+        self.log_items: list[BusEvent | list[Delivery]] = []  # lockstep: not yet published
+        self.log_deliveries = 0
         self.missed_barriers = 0
         self.rounds = 0
         self.round_wait_s = 0.0  # wall time spent waiting for nodes to catch up
@@ -258,16 +310,20 @@ class _Bus:
         self._threads: list[threading.Thread] = []
         self._stop = arbiter.stopping
         self._entities: list[Any] = []
+        self._session: zenoh.Session | None = None
+        self._node_pubs: dict[str, Any] = {}  # own-route keys → publishers (scheduler only)
 
     # -- setup / teardown -------------------------------------------------------------------
 
     def declare(self, session: zenoh.Session) -> None:
         """Declare this bus's zenoh entities (publisher first, so no event is lost)."""
-        self.pub = session.declare_publisher(
-            rx_key(self.run, self.channel),
+        self._session = session
+        self.pub = self._declare_pub(rx_key(self.run, self.channel))
+        # The record for tools is not waited on: let zenoh batch it with what follows.
+        self.log_pub = session.declare_publisher(
+            log_key(self.run, self.channel),
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
-            express=True,  # send at once, not batched with what follows: latency first
         )
         # A Rust-side channel drained by our tx thread: with a Python callback, zenoh's
         # routing threads (this process is the router) would wait for the GIL.
@@ -290,7 +346,16 @@ class _Bus:
         )
         self.token = liveliness.declare_token(arbiter_token_key(self.run, self.channel))
         self._entities = [self.token, self.stats_queryable, self.fault_sub, self.node_sub,
-                          self.tx_sub, self.pub]
+                          self.tx_sub, self.pub, self.log_pub]
+
+    def _declare_pub(self, key_expr: str) -> Any:
+        assert self._session is not None
+        return self._session.declare_publisher(
+            key_expr,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            express=True,  # send at once, not batched with what follows: latency first
+        )
 
     def start(self) -> None:
         """Start the tx and scheduler threads."""
@@ -306,46 +371,53 @@ class _Bus:
         for t in self._threads:
             if t.name.endswith("sched"):
                 t.join(timeout=5)  # before its publisher goes away
-        for ent in self._entities:
+        for ent in [*self._entities, *self._node_pubs.values()]:
             with contextlib.suppress(zenoh.ZError):
                 ent.undeclare()  # the tx subscriber's undeclare ends the tx thread's recv()
+        self._node_pubs.clear()
         for t in self._threads:
             t.join(timeout=5)
 
     # -- node attach / detach ---------------------------------------------------------------
 
     def _on_token(self, sample: zenoh.Sample) -> None:
-        parts = str(sample.key_expr).split("/")
-        name, session_id = parts[-2], parts[-1]
+        try:
+            name, session_id, route = parse_node_token(str(sample.key_expr))
+        except ValueError:
+            return
+        own = route == ROUTE_OWN
+        own_key = node_rx_key(self.run, self.channel, name, session_id)
         put = sample.kind == zenoh.SampleKind.PUT
         with self.lock:
             now = self.model.now_ns
-            owner = self.attached.get(name)
+            r = self.attached.get(name)
+            owner = r.session_id if r is not None else None
             if put:
                 if owner == session_id:
                     return  # the same token reported twice
                 if owner is not None:
                     self.refused += 1
-                    self.events.append(BusEvent(EventKind.REFUSED, 0, name, now,
-                                                detail=session_id))
+                    self.events.append((own_key if own else None, BusEvent(
+                        EventKind.REFUSED, 0, name, now, detail=session_id)))
                     log.warning("%s: refused a second node named %r", self.channel, name)
                 else:
                     self.model.attach(name)
-                    self.attached[name] = session_id
+                    self.attached[name] = _Route(session_id, own, own_key)
                     node_id = self.node_ids.get(name)
                     if node_id is None:
                         node_id = self.node_ids[name] = self._next_id
                         self._next_id += 1
                     self.counters.setdefault(name, _NodeCounters())
                     cfg = self.arbiter.config
-                    self.events.append(BusEvent(
+                    self.events.append((own_key if own else None, BusEvent(
                         EventKind.ATTACHED, node_id, name, now, cfg.bitrate_bps,
-                        cfg.data_bitrate_bps or 0, self.clock.mode, session_id))
+                        cfg.data_bitrate_bps or 0, self.clock.mode, session_id)))
             elif owner == session_id:
                 self.model.detach(name)
                 del self.attached[name]
                 self.idle.pop(name, None)
-                self.events.append(BusEvent(EventKind.DETACHED, self.node_ids[name], name, now))
+                self.events.append((None, BusEvent(EventKind.DETACHED, self.node_ids[name],
+                                                   name, now)))
             else:
                 return  # a refused duplicate went away
         self.wake.set()
@@ -392,6 +464,8 @@ class _Bus:
                         decoded.append((node, Idle.unpack(payload)))
                     elif head == _BARRIER_KIND:
                         decoded.append((node, Barrier.unpack(payload)))
+                    elif head == _SUBSCRIBE_KIND:
+                        decoded.append((node, Subscribe.unpack(payload)))
                     else:
                         decoded.append((node, TxBatch.unpack(payload).frames))
                 except WireFormatError as exc:
@@ -406,8 +480,22 @@ class _Bus:
                 t = self.clock.wall_ns() if realtime else model.now_ns
                 for node, item in decoded:
                     if isinstance(item, Barrier):
-                        self.events.append(BusEvent(EventKind.BARRIER, self.node_ids.get(node, 0),
-                                                    node, t, detail=str(item.token)))
+                        r = self.attached.get(node)
+                        self.events.append((r.key if r is not None and r.own else None, BusEvent(
+                            EventKind.BARRIER, self.node_ids.get(node, 0), node, t,
+                            detail=str(item.token))))
+                        continue
+                    if isinstance(item, Subscribe):
+                        r = self.attached.get(node)
+                        if r is not None and r.own:
+                            had_time = r.want_time
+                            r.subscribe(item)
+                            if r.want_time and not had_time and self.last_time_ns >= 0:
+                                # It asks now: tell it where the bus is (its stream is in
+                                # order, so every earlier delivery is already on its way).
+                                self.events.append((r.key, BusEvent(
+                                    EventKind.TIME, 0, "", self.last_time_ns,
+                                    mode=Mode.LOCKSTEP)))
                         continue
                     if isinstance(item, Idle):
                         if node in self.attached:
@@ -445,24 +533,99 @@ class _Bus:
 
     # -- deliveries -------------------------------------------------------------------------
 
-    def _publish(self, events: list[BusEvent], payloads: list[bytes],
-                 time_event_ns: int | None = None) -> bool:
-        """Publish bus events, rx batches and (lockstep) a TIME event, in that order;
-        False if the session closed under us while shutting down. Only the scheduler
-        thread publishes on the rx key, so this runs outside the lock."""
-        put = self.pub.put
+    def _plan(self, events: list[tuple[str | None, BusEvent]], deliveries: list[Delivery],
+              time_event_ns: int | None = None) -> list[tuple[str | None, bytes]]:
+        """What to publish for these events and deliveries, in order, as (destination,
+        payload): a node's own key, or None for the bus's rx stream. Marks what each node
+        was sent (``_Route.last_seq``) and queues everything for the log. Under the lock."""
+        plan: list[tuple[str | None, bytes]] = []
+        routes = self.attached
+        to_all = any(not r.own for r in routes.values())
+        for dest, ev in events:
+            if dest is None:
+                if to_all:
+                    plan.append((None, ev.pack()))
+            else:
+                plan.append((dest, ev.pack()))
+            if dest is None or ev.event is not EventKind.TIME:
+                self.log_items.append(ev)
+        if deliveries:
+            node_ids = self.node_ids
+            # A delivery to a node that has gone reaches nobody; the log keeps the wire's view.
+            live = [d for d in deliveries if d.to is None or d.to in routes]
+            if live:
+                last = live[-1].seq
+                if to_all:
+                    plan.extend((None, p) for p in pack_rx_batch(live, node_ids))
+                for name, r in routes.items():
+                    if not r.own:
+                        r.last_seq = last
+                        continue
+                    mine = [d for d in live if r.takes(d, name)]
+                    if mine:
+                        r.last_seq = mine[-1].seq
+                        plan.extend((r.key, p) for p in pack_rx_batch(mine, node_ids))
+            self.log_items.append(deliveries)
+            self.log_deliveries += len(deliveries)
+            self.deliveries_published += len(deliveries)
+        if time_event_ns is not None:
+            ev = BusEvent(EventKind.TIME, 0, "", time_event_ns, mode=Mode.LOCKSTEP)
+            payload = ev.pack()
+            if to_all:
+                plan.append((None, payload))
+            plan.extend((r.key, payload) for r in routes.values() if r.own and r.want_time)
+            self.log_items.append(ev)
+        self.rx_messages_published += len(plan)
+        return plan
+
+    def _take_log(self) -> list[bytes]:
+        """The log's pending items as payloads (deliveries packed together), and clear it.
+        Under the lock."""
+        out: list[bytes] = []
+        run: list[Delivery] = []
+        for item in self.log_items:
+            if isinstance(item, list):
+                run.extend(item)
+                continue
+            if run:
+                out.extend(pack_rx_batch(run, self.node_ids))
+                run = []
+            out.append(item.pack())
+        if run:
+            out.extend(pack_rx_batch(run, self.node_ids))
+        self.log_items = []
+        self.log_deliveries = 0
+        return out
+
+    def _publish(self, plan: list[tuple[str | None, bytes]], log_payloads: list[bytes]) -> bool:
+        """Publish a plan (see :meth:`_plan`) and log payloads, in that order; False if the
+        session closed under us while shutting down. Only the scheduler thread publishes to
+        nodes and the log, so this runs outside the lock."""
+        pubs = self._node_pubs
         try:
-            for ev in events:
-                put(ev.pack())
-            for p in payloads:
-                put(p)
-            if time_event_ns is not None:
-                put(BusEvent(EventKind.TIME, 0, "", time_event_ns, mode=Mode.LOCKSTEP).pack())
+            for dest, payload in plan:
+                if dest is None:
+                    self.pub.put(payload)
+                    continue
+                pub = pubs.get(dest)
+                if pub is None:
+                    pub = pubs[dest] = self._declare_pub(dest)
+                pub.put(payload)
+            for payload in log_payloads:
+                self.log_pub.put(payload)
         except zenoh.ZError:
             if self._stop.is_set():
                 return False
             raise
         return True
+
+    def _forget_gone(self) -> None:
+        """Undeclare the own-stream publishers of nodes that have gone (scheduler only)."""
+        with self.lock:
+            live = {r.key for r in self.attached.values() if r.own}
+        for k in [k for k in self._node_pubs if k not in live]:
+            with contextlib.suppress(zenoh.ZError):
+                self._node_pubs.pop(k).undeclare()
 
     def _schedule_loop(self) -> None:
         """Realtime: deliver when the wall clock reaches each frame's end (no busy loop)."""
@@ -482,14 +645,14 @@ class _Bus:
                 events, self.events = self.events, []
                 nxt = model.next_event_ns()
                 self.deadline_ns = nxt
-                payloads = pack_rx_batch(deliveries, self.node_ids) if deliveries else []
-                self.deliveries_published += len(deliveries)
-                self.rx_messages_published += len(payloads)
-            if not self._publish(events, payloads):
+                plan = self._plan(events, deliveries) if deliveries or events else []
+                log_payloads = self._take_log() if self.log_items else []
+            if not self._publish(plan, log_payloads):
                 return
             mono = time.monotonic_ns()
             if mono >= next_stats:
                 self._publish_stats()
+                self._forget_gone()
                 next_stats = max(next_stats + period_ns, mono)
             timeout_ns = next_stats - mono
             if nxt is not None:
@@ -504,15 +667,28 @@ class _Bus:
                     continue  # due already: advance again without sleeping
             timed_out = not self.wake.wait(timeout_ns / 1e9)
 
-    def _caught_up(self) -> list[str]:
-        """Attached nodes that have not yet handled every published delivery."""
-        n = self.next_seq
-        return [name for name in self.attached
-                if self.idle.get(name, (-1, 0))[0] < n]
+    def _behind(self) -> list[str]:
+        """Attached nodes that owe an answer: not yet caught up with what they were sent
+        (or, just attached, not yet heard from). Under the lock."""
+        idle = self.idle
+        return [name for name, r in self.attached.items()
+                if (i := idle.get(name)) is None or i[0] <= r.last_seq]
+
+    def _owed(self, deliveries: list[Delivery]) -> bool:
+        """Whether any attached node takes one of ``deliveries`` (and so must answer)."""
+        for name, r in self.attached.items():
+            if not r.own:
+                return True
+            for d in deliveries:
+                if r.takes(d, name):
+                    return True
+        return False
 
     def _lockstep_loop(self) -> None:
         """Lockstep rounds: when every node is caught up, deliver up to one quantum of bus
-        time (never past any node's promise or the current world frame), then wait again.
+        time (never past any node's promise or the current world frame), then wait for the
+        nodes that were sent something. Deliveries nobody takes need no answer, so the
+        wire runs on through them in the same round.
 
         Every node answers the deliveries it took at their bus time, and the wire only
         moves once all answers are in, so the order and timing on the bus follow from the
@@ -524,14 +700,13 @@ class _Bus:
         period_ns = int(cfg.stats_period_s * 1e9)
         next_stats = time.monotonic_ns() + period_ns
         waiting_since: float | None = None
-        last_time_event = -1
         while not self._stop.is_set():
             self.wake.clear()
-            published_time = None
             with self.lock:
                 events, self.events = self.events, []
-                deliveries: list[Any] = []
-                behind = self._caught_up()
+                deliveries: list[Delivery] = []
+                time_event = None
+                behind = self._behind()
                 if behind and waiting_since is not None and (
                         time.monotonic() - waiting_since > cfg.barrier_deadline_s):
                     # A node that does not answer (stopped, or never calls recv()) must not
@@ -539,40 +714,44 @@ class _Bus:
                     self.missed_barriers += 1
                     log.warning("%s: lockstep barrier missed by %s", self.channel, behind)
                     for name in behind:
-                        self.idle[name] = (self.next_seq, NEVER_NS)
+                        self.idle[name] = (self.attached[name].last_seq + 1, NEVER_NS)
                     behind = []
                 if not behind and waiting_since is not None:
                     self.round_wait_s += time.monotonic() - waiting_since
                     self.slowest[self.last_idle_node] += 1
+                    waiting_since = None
                 if not behind:
                     horizon = clock.tick_ns + cfg.frame_ns if clock.ticks else 0
                     safe = min([horizon, *(p for _, p in self.idle.values())])
+                    owed = False
                     nxt = model.next_event_ns()
-                    while nxt is not None and nxt <= safe and not deliveries:
+                    while nxt is not None and nxt <= safe and not owed:
                         target = min(safe, max(nxt, model.now_ns) + cfg.quantum_ns)
-                        deliveries = model.advance(target)
-                        if not deliveries:
-                            nxt = model.next_event_ns()  # a step that delivered nothing
+                        got = model.advance(target)
+                        if got:
+                            deliveries.extend(got)
+                            owed = self._owed(got)
+                        nxt = model.next_event_ns()
                     if deliveries:
-                        self.next_seq = deliveries[-1].seq + 1
                         self.rounds += 1
-                        waiting_since = self.published_at = time.monotonic()
-                    else:
-                        waiting_since = None
-                        t_done = min(safe, horizon)
-                        if clock.ticks and t_done > last_time_event:
-                            published_time = last_time_event = t_done
-                payloads = pack_rx_batch(deliveries, self.node_ids) if deliveries else []
-                self.deliveries_published += len(deliveries)
-                self.rx_messages_published += len(payloads)
-            if not self._publish(events, payloads, published_time):
+                    if not owed and clock.ticks and safe > self.last_time_ns:
+                        # Nothing left to deliver up to safe and nobody to answer: every
+                        # delivery up to there is out.
+                        time_event = self.last_time_ns = safe
+                plan = self._plan(events, deliveries, time_event)
+                if self._behind():
+                    waiting_since = self.published_at = time.monotonic()
+                flush = time_event is not None or self.log_deliveries >= LOG_FLUSH_DELIVERIES
+                log_payloads = self._take_log() if flush and self.log_items else []
+            if not self._publish(plan, log_payloads):
                 return
             mono = time.monotonic_ns()
             if mono >= next_stats:
                 self._publish_stats()
+                self._forget_gone()
                 next_stats = max(next_stats + period_ns, mono)
-            if payloads:
-                continue  # nodes answer; their Idle messages wake us
+            if deliveries and waiting_since is None:
+                continue  # nobody to wait for: the wire may go on at once
             self.wake.wait(min(0.05, max(0.0, (next_stats - mono) / 1e9)))
 
     # -- stats ------------------------------------------------------------------------------

@@ -94,14 +94,19 @@ from hil.vcan.wire import (
     KIND_EVENT,
     KIND_RX,
     NEVER_NS,
+    ROUTE_ALL,
+    ROUTE_OWN,
     Barrier,
     BusEvent,
     EventKind,
     Idle,
     Mode,
+    Subscribe,
     arbiter_token_key,
     arbiter_token_wildcard,
+    filters_from_python_can,
     iter_rx_records,
+    node_rx_key,
     node_token_key,
     pack_tx_at,
     pack_tx_frame,
@@ -242,6 +247,12 @@ class HilBus(can.BusABC):
             raise VcanInitializationError(f"HilBus: {exc}") from None
         self.channel_info = f"hil {self.channel} node {self.node} ({self.endpoint}, run {self.run})"
         self._receive_own = bool(receive_own_messages)
+        # A node that takes every frame, its echo included, reads the bus's one rx stream;
+        # any other reads its own, which carries only what it keeps (it is not woken for
+        # the rest, and a lockstep arbiter does not wait on it for frames it never sees).
+        self._route = ROUTE_ALL if self._receive_own and not can_filters else ROUTE_OWN
+        self._subscribed: Subscribe | None = None
+        self._sub_filters = filters_from_python_can(can_filters)
         self._fd = bool(fd)
         self._can_protocol = can.CanProtocol.CAN_FD if self._fd else can.CanProtocol.CAN_20
         self._rx_limit = int(rx_queue_size)
@@ -321,7 +332,9 @@ class HilBus(can.BusABC):
         # A Rust-side channel drained by our own thread: the zenoh thread never waits for
         # the GIL (a direct callback would), and a daemon thread never blocks exit.
         rx_sub = session.declare_subscriber(
-            rx_key(self.run, self.channel), zenoh.handlers.FifoChannel(RX_CHANNEL_SAMPLES)
+            rx_key(self.run, self.channel) if self._route == ROUTE_ALL
+            else node_rx_key(self.run, self.channel, self.node, self._session_id),
+            zenoh.handlers.FifoChannel(RX_CHANNEL_SAMPLES),
         )
         self._entities.append(rx_sub)
         self._entities.append(session.liveliness().declare_subscriber(
@@ -342,7 +355,7 @@ class HilBus(can.BusABC):
         self._rx_thread.start()
         # Subscribed first, token second: the ATTACHED event cannot pass us by.
         self._entities.append(session.liveliness().declare_token(
-            node_token_key(self.run, self.channel, self.node, self._session_id)
+            node_token_key(self.run, self.channel, self.node, self._session_id, self._route)
         ))
         if not self._attached.wait(attach_timeout):
             raise VcanInitializationError(
@@ -354,12 +367,35 @@ class HilBus(can.BusABC):
                 f"node name {self.node!r} is already attached to {self.channel}; pick another "
                 "node= (or leave it out for a generated one)"
             )
+        # What we take, before anything else we say: the arbiter applies it first.
+        self._subscribe(self._sub_filters)
         if self.mode is Mode.LOCKSTEP:
             # Announce our promise at once: 0 for a ticked node (hold the wire until its
             # first lockstep_ready), "never" for a node that only answers frames.
             with self._rx_lock:
                 self._idle_sent = (self._seen_seq, self._promise)
                 self._pub.put(Idle(*self._idle_sent).pack())
+
+    def _subscribe(self, filters: Any, want_time: bool = False) -> None:
+        """Own route: tell the arbiter what this node takes (only when it changes)."""
+        if self._route != ROUTE_OWN or self._closed:
+            return
+        prev = self._subscribed
+        sub = Subscribe(filters, self._receive_own,
+                        want_time or (prev is not None and prev.want_time))
+        if sub == prev:
+            return
+        self._subscribed = sub
+        with contextlib.suppress(zenoh.ZError):
+            self._pub.put(sub.pack())
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        # python-can's hook for set_filters (and the constructor's can_filters): the arbiter
+        # sends only what they pass; recv() applies them as well, so a change in flight
+        # never lets through what the new filters refuse.
+        self._sub_filters = filters_from_python_can(filters)
+        if self._my_id:
+            self._subscribe(self._sub_filters)
 
     def _served_channels(self, session: zenoh.Session, timeout: float) -> set[str]:
         served: set[str] = set()
@@ -670,6 +706,8 @@ class HilBus(can.BusABC):
 
         When it returns True, every delivery up to ``t_ns`` is already queued for ``recv``.
         """
+        if self._route == ROUTE_OWN and not (self._subscribed and self._subscribed.want_time):
+            self._subscribe(self._sub_filters, want_time=True)  # TIME events from now on
         with self._time_cond:
             return self._time_cond.wait_for(lambda: self._time_event_ns >= t_ns, timeout)
 

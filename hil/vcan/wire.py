@@ -5,7 +5,14 @@ Key space of one bus ``<ch>`` in run ``<run>`` (all built with :func:`envsim.wir
     ants/<run>/can/<ch>/tx/<node>          node → arbiter   TxBatch: frames to send
     ants/<run>/can/<ch>/rx                 arbiter → nodes  RxBatch (deliveries, wire
                                                             order) and BusEvent, one stream
-    ants/<run>/can/<ch>/node/<node>/<zid>  liveliness token of an attached node
+                                                            (nodes on the "all" route)
+    ants/<run>/can/<ch>/rx/<node>/<zid>    arbiter → node   the same, only what that node
+                                                            takes (nodes on the "own" route)
+    ants/<run>/can/<ch>/log                arbiter → tools  every delivery and event, for
+                                                            recorders (lockstep: once a
+                                                            frame, before its TIME event)
+    ants/<run>/can/<ch>/node/<node>/<zid>/<route>
+                                           liveliness token of an attached node
     ants/<run>/can/<ch>/arbiter            liveliness token: the arbiter serves <ch>
     ants/<run>/can/<ch>/stats              JSON counters, published every second and
                                            answered on query
@@ -33,6 +40,15 @@ the token, everything the node sent before has been taken (and counted).
 Lockstep only, node → arbiter on the ``tx`` key: ``TxAt`` (kind 5) is one frame with the
 bus time at which it enters arbitration (:func:`pack_tx_at`); ``Idle`` (kind 6) says the
 node has handled every delivery before a seq and what it promises (:class:`Idle`).
+
+Routes. A node on the ``all`` route (:data:`ROUTE_ALL`: no filters, own echo wanted)
+takes the bus's one ``rx`` stream, every delivery of the wire. A node on the ``own`` route
+(:data:`ROUTE_OWN`) tells the arbiter its acceptance filters and whether it wants its own
+echo (``Subscribe``, kind 7, on its ``tx`` key) and gets, on its own key, only the
+deliveries it would keep, the events addressed to it and, if it asks, the lockstep
+``TIME`` events. The wire order is the same for everyone: each node's stream is a
+subsequence of the wire's. A node the arbiter sends nothing is not woken, and in lockstep
+the arbiter waits for the answers of the nodes it delivered to only.
 
 Flag bits (``FLAG_*``) are the same in both directions. The packers do not validate CAN
 rules (that is the wire model's job, so a bad frame gets a counted rejection, never an
@@ -68,23 +84,33 @@ __all__ = [
     "KIND_EVENT",
     "KIND_IDLE",
     "KIND_RX",
+    "KIND_SUBSCRIBE",
     "KIND_TX",
     "KIND_TX_AT",
     "NEVER_NS",
+    "ROUTES",
+    "ROUTE_ALL",
+    "ROUTE_OWN",
     "SCHEMA_VERSION",
     "Barrier",
     "BusEvent",
+    "CanFilter",
     "EventKind",
     "Idle",
     "Mode",
     "RxBatch",
     "RxRecord",
+    "Subscribe",
     "TxBatch",
     "arbiter_token_key",
     "arbiter_token_wildcard",
     "fault_key",
+    "filters_from_python_can",
+    "filters_match",
     "frame_flags",
     "iter_rx_records",
+    "log_key",
+    "node_rx_key",
     "node_token_key",
     "node_token_wildcard",
     "pack_fault_rule",
@@ -92,6 +118,7 @@ __all__ = [
     "pack_stats",
     "pack_tx_at",
     "pack_tx_frame",
+    "parse_node_token",
     "rx_key",
     "stats_key",
     "tx_key",
@@ -109,6 +136,11 @@ KIND_EVENT = 3
 KIND_BARRIER = 4
 KIND_TX_AT = 5  # lockstep: one frame with the bus time it is to enter arbitration
 KIND_IDLE = 6  # lockstep: "I have handled every delivery before seq, and promise …"
+KIND_SUBSCRIBE = 7  # "own" route: what this node takes from the wire
+
+ROUTE_ALL = "all"  # the node reads the bus's rx stream (every delivery)
+ROUTE_OWN = "own"  # the node reads its own stream (what its filters pass)
+ROUTES = (ROUTE_ALL, ROUTE_OWN)
 
 NEVER_NS = 2**63 - 1  # an Idle promise of "nothing unprompted, ever"
 
@@ -130,6 +162,10 @@ _EVENT = struct.Struct("<BBBHqIIB")  # kind, version, event, node_id, bus_time, 
 _BARRIER = struct.Struct("<BBI")  # kind, version, token
 _TX_AT = struct.Struct("<BBqIBBB")  # kind, version, at_ns, arbitration_id, flags, dlc, len
 _IDLE = struct.Struct("<BBQq")  # kind, version, next_seq, promise_ns
+_SUBSCRIBE = struct.Struct("<BBBH")  # kind, version, flags, filter count
+_FILTER = struct.Struct("<IIB")  # can_id, can_mask, extended (0 no, 1 yes, 2 either)
+SUB_RECEIVE_OWN = 0x01
+SUB_WANT_TIME = 0x02
 
 
 # -- keys -----------------------------------------------------------------------------------
@@ -150,15 +186,34 @@ def rx_key(run: str, channel: str) -> str:
     return key(run, "can", channel, "rx")
 
 
-def node_token_key(run: str, channel: str, node: str, session_id: str) -> str:
+def node_rx_key(run: str, channel: str, node: str, session_id: str) -> str:
+    """Key of one node's own stream (the ``own`` route; see the module docstring)."""
+    return key(run, "can", channel, "rx", node, session_id)
+
+
+def log_key(run: str, channel: str) -> str:
+    """Key of the bus's record of every delivery and event, for recorders."""
+    return key(run, "can", channel, "log")
+
+
+def node_token_key(run: str, channel: str, node: str, session_id: str,
+                   route: str = ROUTE_ALL) -> str:
     """Liveliness token of an attached node; ``session_id`` (the zenoh session id) tells
-    apart two processes that claim the same node name."""
-    return key(run, "can", channel, "node", node, session_id)
+    apart two processes that claim the same node name; ``route`` is where it reads."""
+    if route not in ROUTES:
+        raise WireFormatError(f"route must be one of {ROUTES}, got {route!r}")
+    return key(run, "can", channel, "node", node, session_id, route)
 
 
 def node_token_wildcard(run: str, channel: str) -> str:
     """Key expression matching every node token of a bus."""
-    return key(run, "can", channel, "node", "*", "*")
+    return key(run, "can", channel, "node", "*", "*", "*")
+
+
+def parse_node_token(key_expr: str) -> tuple[str, str, str]:
+    """(node, session id, route) of a node token key."""
+    node, session_id, route = key_expr.split("/")[-3:]
+    return node, session_id, route
 
 
 def arbiter_token_key(run: str, channel: str) -> str:
@@ -345,6 +400,86 @@ class Idle:
         if kind != KIND_IDLE or version != SCHEMA_VERSION:
             raise WireFormatError(f"expected Idle (kind {KIND_IDLE}), got kind {kind} v{version}")
         return cls(next_seq, promise)
+
+
+CanFilter = tuple[int, int, int]
+"""(can_id, can_mask, extended) with extended 0 (standard only), 1 (extended only), 2 (both)."""
+
+
+def filters_from_python_can(filters: Sequence[Any] | None
+                            ) -> tuple[CanFilter, ...] | None:
+    """python-can's filter dicts as :data:`CanFilter` tuples; None (or empty): every frame.
+
+    Returns None also for filters that do not fit the wire's fields (the node then takes
+    everything and filters on its own, which is never wrong).
+    """
+    if not filters:
+        return None
+    out: list[CanFilter] = []
+    for f in filters:
+        try:
+            can_id, can_mask = int(f["can_id"]), int(f["can_mask"])
+        except (KeyError, TypeError, ValueError):
+            return None
+        if not (0 <= can_id < 2**32 and 0 <= can_mask < 2**32):
+            return None
+        ext = 2 if "extended" not in f else int(bool(f["extended"]))
+        out.append((can_id, can_mask, ext))
+    return tuple(out)
+
+
+def filters_match(filters: tuple[CanFilter, ...] | None, arbitration_id: int,
+                  is_extended: bool) -> bool:
+    """python-can's matching rule (``BusABC._matches_filters``) on :data:`CanFilter`s."""
+    if filters is None:
+        return True
+    for can_id, can_mask, ext in filters:
+        if ext != 2 and ext != is_extended:
+            continue
+        if (can_id ^ arbitration_id) & can_mask == 0:
+            return True
+    return False
+
+
+@dataclass(frozen=True)
+class Subscribe:
+    """"Own" route: what this node takes from the wire (node → arbiter, on its tx key).
+
+    ``filters`` None: every frame. Error frames always pass, as SocketCAN's error mask
+    lets them. ``want_time``: also send me the lockstep ``TIME`` events.
+    """
+
+    KIND: ClassVar[int] = KIND_SUBSCRIBE
+    filters: tuple[CanFilter, ...] | None = None
+    receive_own: bool = False
+    want_time: bool = False
+
+    def pack(self) -> bytes:
+        """Encode: ``u8 kind (7), u8 version, u8 flags, u16 count``, then per filter
+        ``u32 can_id, u32 can_mask, u8 extended``."""
+        filters = self.filters or ()
+        flags = (SUB_RECEIVE_OWN if self.receive_own else 0) | (
+            SUB_WANT_TIME if self.want_time else 0)
+        return _SUBSCRIBE.pack(KIND_SUBSCRIBE, SCHEMA_VERSION, flags, len(filters)) + b"".join(
+            _FILTER.pack(*f) for f in filters)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> Subscribe:
+        """Decode; raises :class:`hil.WireFormatError` on a malformed payload."""
+        try:
+            kind, version, flags, count = _SUBSCRIBE.unpack_from(payload, 0)
+        except struct.error:
+            raise WireFormatError(f"Subscribe needs {_SUBSCRIBE.size} bytes") from None
+        if kind != KIND_SUBSCRIBE or version != SCHEMA_VERSION:
+            raise WireFormatError(
+                f"expected Subscribe (kind {KIND_SUBSCRIBE}), got kind {kind} v{version}")
+        if len(payload) != _SUBSCRIBE.size + count * _FILTER.size:
+            raise WireFormatError("Subscribe length does not match its filter count")
+        filters = tuple(_FILTER.unpack_from(payload, _SUBSCRIBE.size + i * _FILTER.size)
+                        for i in range(count))
+        if any(ext > 2 for _, _, ext in filters):
+            raise WireFormatError("Subscribe filter has an unknown extended value")
+        return cls(filters or None, bool(flags & SUB_RECEIVE_OWN), bool(flags & SUB_WANT_TIME))
 
 
 @dataclass(frozen=True)
