@@ -146,7 +146,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with zenoh.open(zenoh_config(connect=[cfg["endpoint"]], mode="client")) as session, \
             can.Bus(**cfg["bus"]) as bus:
-        pub_act = session.declare_publisher(key(run, "act", sail, "actuator"))
+        # The world waits for it (lockstep): never dropped.
+        pub_act = session.declare_publisher(
+            key(run, "act", sail, "actuator"), congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE)
 
         def publish_actuation(frame_ns: int, turning: int, step_deg: float) -> None:
             pub_act.put(Actuation(frame_ns, turning, step_deg).pack())

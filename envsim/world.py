@@ -250,10 +250,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     box = _Mailbox()
     with zenoh.open(zenoh_config(connect=[cfg.endpoint], mode="client")) as session:
         run = cfg.run
-        pub_clock = session.declare_publisher(clock_key(run))
-        pub_truth = session.declare_publisher(key(run, "truth"))
-        pub_status = session.declare_publisher(key(run, "world", "status"))
-        pub_sense = {s.name: session.declare_publisher(key(run, "sense", s.name, "sunsensor"))
+        # Nothing may be lost (zenoh's default congestion control drops under load, and a
+        # lost tick or exposure stalls a lockstep frame until its deadline): BLOCK, and
+        # reliable. Truth and status are the recorder's telemetry.
+        def publisher(key_expr: str) -> Any:
+            return session.declare_publisher(
+                key_expr, congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE)
+
+        pub_clock = publisher(clock_key(run))
+        pub_truth = publisher(key(run, "truth"))
+        pub_status = publisher(key(run, "world", "status"))
+        pub_sense = {s.name: publisher(key(run, "sense", s.name, "sunsensor"))
                      for s in cfg.sails if "sunsensor" in s.devices}
 
         def on_act(sample: Any) -> None:

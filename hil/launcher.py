@@ -479,7 +479,8 @@ class Run(Launcher):
                     c = self._start_child(p, cfg_dir, log_dir)
                     self.events("process_start", name=p.name, role=p.role, pid=c.popen.pid)
                 self._await_ready(procs, alive, status_cond)
-                session.put(key(self.run_id, "ctl", "start"), b"")
+                session.put(key(self.run_id, "ctl", "start"), b"",
+                            congestion_control=zenoh.CongestionControl.BLOCK)
                 self.run_wall_start = time.monotonic()
                 self.events("run_start", sim_time_ns=0,
                             startup_s=round(self.run_wall_start - self.wall_start, 3))
