@@ -146,10 +146,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with zenoh.open(zenoh_config(connect=[cfg["endpoint"]], mode="client")) as session, \
             can.Bus(**cfg["bus"]) as bus:
-        # The world waits for it (lockstep): never dropped.
+        # The world waits for it (lockstep): never dropped, and out at once.
         pub_act = session.declare_publisher(
             key(run, "act", sail, "actuator"), congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE)
+            reliability=zenoh.Reliability.RELIABLE, express=True)
 
         def publish_actuation(frame_ns: int, turning: int, step_deg: float) -> None:
             pub_act.put(Actuation(frame_ns, turning, step_deg).pack())
@@ -172,12 +172,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return
             dev.on_image(img)
 
+        # Handled on zenoh's receiving thread as they arrive (no hand-over to a Python
+        # thread: in lockstep every tick waits for the devices' answers).
         subs = []
         if kind in ("clock", "actuator"):
-            subs.append(session.declare_subscriber(clock_key(run), on_clock))
+            subs.append(session.declare_subscriber(
+                clock_key(run), zenoh.handlers.Callback(on_clock, indirect=False)))
         if kind == "sunsensor":
-            subs.append(session.declare_subscriber(key(run, "sense", sail, "sunsensor"),
-                                                   on_sense))
+            subs.append(session.declare_subscriber(
+                key(run, "sense", sail, "sunsensor"),
+                zenoh.handlers.Callback(on_sense, indirect=False)))
         dev.warm_up()  # load compiled kernels now, not in the first frame
         token = session.liveliness().declare_token(key(run, "proc", cfg["name"]))
         while not stop.is_set():

@@ -248,20 +248,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     box = _Mailbox()
+    # The main thread and zenoh's thread (actuations) hand over every frame; CPython's
+    # default 5 ms switch interval would make each hand-over wait for the GIL.
+    sys.setswitchinterval(1e-4)
     with zenoh.open(zenoh_config(connect=[cfg.endpoint], mode="client")) as session:
         run = cfg.run
         # Nothing may be lost (zenoh's default congestion control drops under load, and a
         # lost tick or exposure stalls a lockstep frame until its deadline): BLOCK, and
-        # reliable. Truth and status are the recorder's telemetry.
-        def publisher(key_expr: str) -> Any:
+        # reliable. Ticks and exposures start every frame: out at once (express), not
+        # batched with what follows. Truth and status are for the recorder.
+        def publisher(key_expr: str, express: bool = False) -> Any:
             return session.declare_publisher(
                 key_expr, congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE)
+                reliability=zenoh.Reliability.RELIABLE, express=express)
 
-        pub_clock = publisher(clock_key(run))
+        pub_clock = publisher(clock_key(run), express=True)
         pub_truth = publisher(key(run, "truth"))
         pub_status = publisher(key(run, "world", "status"))
-        pub_sense = {s.name: publisher(key(run, "sense", s.name, "sunsensor"))
+        pub_sense = {s.name: publisher(key(run, "sense", s.name, "sunsensor"), express=True)
                      for s in cfg.sails if "sunsensor" in s.devices}
 
         def on_act(sample: Any) -> None:
@@ -276,7 +280,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 box.started = True
                 box.cond.notify_all()
 
-        subs = [session.declare_subscriber(key(run, "act", "*", "actuator"), on_act),
+        subs = [session.declare_subscriber(key(run, "act", "*", "actuator"),
+                                           zenoh.handlers.Callback(on_act, indirect=False)),
                 session.declare_subscriber(key(run, "ctl", "start"), on_start)]
         world.warm_up()
         token = session.liveliness().declare_token(key(run, "proc", "world"))

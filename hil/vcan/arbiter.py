@@ -59,7 +59,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal, TextIO
 
@@ -311,7 +311,12 @@ class _Bus:
         self._stop = arbiter.stopping
         self._entities: list[Any] = []
         self._session: zenoh.Session | None = None
-        self._node_pubs: dict[str, Any] = {}  # own-route keys → publishers (scheduler only)
+        self._node_pubs: dict[str, Any] = {}  # own-route keys → publishers (publisher only)
+        # Lockstep: one round at a time, whichever thread runs it (see _step).
+        self._step_lock = threading.Lock()
+        self._waiting_since: float | None = None  # wall time the last round went out
+        self._stats_period_ns = int(cfg.stats_period_s * 1e9)
+        self._next_stats = time.monotonic_ns() + self._stats_period_ns
 
     # -- setup / teardown -------------------------------------------------------------------
 
@@ -325,11 +330,22 @@ class _Bus:
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
         )
-        # A Rust-side channel drained by our tx thread: with a Python callback, zenoh's
-        # routing threads (this process is the router) would wait for the GIL.
-        self.tx_sub = session.declare_subscriber(
-            tx_wildcard(self.run, self.channel), zenoh.handlers.FifoChannel(TX_QUEUE_SAMPLES)
-        )
+        self.tx_sub: Any
+        if self.clock.mode is Mode.LOCKSTEP:
+            # Lockstep waits on every answer: take it on zenoh's thread and run the round
+            # there (a thread in between costs a wake-up per round).
+            self.tx_sub = session.declare_subscriber(
+                tx_wildcard(self.run, self.channel),
+                zenoh.handlers.Callback(self._on_tx, indirect=False),
+            )
+        else:
+            # Realtime: a Rust-side channel drained in batches by our tx thread, so a busy
+            # bus costs one lock per batch and zenoh's routing threads (this process is
+            # the router) never wait for the GIL.
+            self.tx_sub = session.declare_subscriber(
+                tx_wildcard(self.run, self.channel),
+                zenoh.handlers.FifoChannel(TX_QUEUE_SAMPLES),
+            )
         liveliness = session.liveliness()
         self.node_sub = liveliness.declare_subscriber(
             node_token_wildcard(self.run, self.channel),
@@ -358,8 +374,11 @@ class _Bus:
         )
 
     def start(self) -> None:
-        """Start the tx and scheduler threads."""
-        for target, name in ((self._tx_loop, "tx"), (self._schedule_loop, "sched")):
+        """Start the tx (realtime) and scheduler threads."""
+        loops = [(self._schedule_loop, "sched")]
+        if self.clock.mode is Mode.REALTIME:
+            loops.insert(0, (self._tx_loop, "tx"))
+        for target, name in loops:
             t = threading.Thread(target=target, name=f"arbiter-{self.channel}-{name}",
                                  daemon=True)
             t.start()
@@ -420,7 +439,7 @@ class _Bus:
                                                    name, now)))
             else:
                 return  # a refused duplicate went away
-        self.wake.set()
+        self._kick()
 
     def _on_fault(self, sample: zenoh.Sample) -> None:
         try:
@@ -433,15 +452,13 @@ class _Bus:
         with self.lock:
             self.model.add_fault(rule)
             self.fault_rules += 1
-        self.wake.set()  # a rule may change when the wire's next event is
+        self._kick()  # a rule may change when the wire's next event is
 
     # -- transmissions ----------------------------------------------------------------------
 
     def _tx_loop(self) -> None:
+        """Realtime: drain the tx channel in batches (one lock per batch, not per frame)."""
         handler = self.tx_sub.handler
-        model = self.model
-        ok = SubmitStatus.OK
-        realtime = self.clock.mode is Mode.REALTIME
         while True:
             try:
                 samples = [handler.recv()]
@@ -452,84 +469,97 @@ class _Bus:
                     samples.append(s)
             except zenoh.ZError:
                 return  # subscriber undeclared: shutting down
-            decoded: list[tuple[str, Any]] = []
-            for s in samples:
-                node = str(s.key_expr).rpartition("/")[2]
-                payload = s.payload.to_bytes()
-                try:
-                    head = payload[:1]
-                    if head == _TX_AT_KIND:
-                        decoded.append((node, unpack_tx_at(payload)))
-                    elif head == _IDLE_KIND:
-                        decoded.append((node, Idle.unpack(payload)))
-                    elif head == _BARRIER_KIND:
-                        decoded.append((node, Barrier.unpack(payload)))
-                    elif head == _SUBSCRIBE_KIND:
-                        decoded.append((node, Subscribe.unpack(payload)))
-                    else:
-                        decoded.append((node, TxBatch.unpack(payload).frames))
-                except WireFormatError as exc:
-                    with self.lock:
-                        self.malformed_payloads += 1
-                        self.counters.setdefault(node, _NodeCounters()).rejected[
-                            "malformed_payload"] += 1
-                    log.debug("%s: malformed tx payload from %r: %s", self.channel, node, exc)
-            if not decoded:
-                continue
-            with self.lock:
-                t = self.clock.wall_ns() if realtime else model.now_ns
-                for node, item in decoded:
-                    if isinstance(item, Barrier):
-                        r = self.attached.get(node)
-                        self.events.append((r.key if r is not None and r.own else None, BusEvent(
-                            EventKind.BARRIER, self.node_ids.get(node, 0), node, t,
-                            detail=str(item.token))))
-                        continue
-                    if isinstance(item, Subscribe):
-                        r = self.attached.get(node)
-                        if r is not None and r.own:
-                            had_time = r.want_time
-                            r.subscribe(item)
-                            if r.want_time and not had_time and self.last_time_ns >= 0:
-                                # It asks now: tell it where the bus is (its stream is in
-                                # order, so every earlier delivery is already on its way).
-                                self.events.append((r.key, BusEvent(
-                                    EventKind.TIME, 0, "", self.last_time_ns,
-                                    mode=Mode.LOCKSTEP)))
-                        continue
-                    if isinstance(item, Idle):
-                        if node in self.attached:
-                            self.idle[node] = (item.next_seq, item.promise_ns)
-                            self.last_idle_node = node
-                            if _TRACE and self.published_at:
-                                _TRACE.append((node, item.next_seq,
-                                               time.monotonic() - self.published_at))
-                        continue
-                    c = self.counters.get(node)
-                    if c is None:
-                        c = self.counters[node] = _NodeCounters()
-                    if isinstance(item, tuple) and len(item) == 2 and isinstance(item[1], Frame):
-                        at, frame = item
-                        frames: tuple[Frame, ...] = (frame,)
-                        t_sub = max(at, model.now_ns)
-                    else:
-                        frames, t_sub = item, t
-                    for f in frames:
-                        status = model.submit(node, f, t_sub)
-                        if status is ok:
-                            c.submitted += 1
-                        else:
-                            c.rejected[status.value] += 1
-                # Wake the scheduler only if it must act sooner than it planned: events to
-                # publish, or (realtime) a wire event before its deadline. On a busy bus a
-                # new frame only joins the queue, and the wake would be wasted.
-                due = bool(self.events) or not realtime
-                if realtime and not due:
-                    nxt = model.next_event_ns()
-                    deadline = self.deadline_ns
-                    due = nxt is not None and (deadline is None or nxt < deadline)
-            if due:
+            if self._take(samples):
                 self.wake.set()
+
+    def _on_tx(self, sample: zenoh.Sample) -> None:
+        """Lockstep: take a node's message on zenoh's thread and, if the wire may move,
+        run the round at once (no hand-over to another thread on the way)."""
+        self._take((sample,))
+        self._step()
+
+    def _take(self, samples: Iterable[zenoh.Sample]) -> bool:
+        """Decode and apply nodes' tx messages; True if the scheduler should act now."""
+        model = self.model
+        ok = SubmitStatus.OK
+        realtime = self.clock.mode is Mode.REALTIME
+        decoded: list[tuple[str, Any]] = []
+        for s in samples:
+            node = str(s.key_expr).rpartition("/")[2]
+            payload = s.payload.to_bytes()
+            try:
+                head = payload[:1]
+                if head == _TX_AT_KIND:
+                    decoded.append((node, unpack_tx_at(payload)))
+                elif head == _IDLE_KIND:
+                    decoded.append((node, Idle.unpack(payload)))
+                elif head == _BARRIER_KIND:
+                    decoded.append((node, Barrier.unpack(payload)))
+                elif head == _SUBSCRIBE_KIND:
+                    decoded.append((node, Subscribe.unpack(payload)))
+                else:
+                    decoded.append((node, TxBatch.unpack(payload).frames))
+            except WireFormatError as exc:
+                with self.lock:
+                    self.malformed_payloads += 1
+                    self.counters.setdefault(node, _NodeCounters()).rejected[
+                        "malformed_payload"] += 1
+                log.debug("%s: malformed tx payload from %r: %s", self.channel, node, exc)
+        if not decoded:
+            return False
+        with self.lock:
+            t = self.clock.wall_ns() if realtime else model.now_ns
+            for node, item in decoded:
+                if isinstance(item, Barrier):
+                    r = self.attached.get(node)
+                    self.events.append((r.key if r is not None and r.own else None, BusEvent(
+                        EventKind.BARRIER, self.node_ids.get(node, 0), node, t,
+                        detail=str(item.token))))
+                    continue
+                if isinstance(item, Subscribe):
+                    r = self.attached.get(node)
+                    if r is not None and r.own:
+                        had_time = r.want_time
+                        r.subscribe(item)
+                        if r.want_time and not had_time and self.last_time_ns >= 0:
+                            # It asks now: tell it where the bus is (its stream is in
+                            # order, so every earlier delivery is already on its way).
+                            self.events.append((r.key, BusEvent(
+                                EventKind.TIME, 0, "", self.last_time_ns,
+                                mode=Mode.LOCKSTEP)))
+                    continue
+                if isinstance(item, Idle):
+                    if node in self.attached:
+                        self.idle[node] = (item.next_seq, item.promise_ns)
+                        self.last_idle_node = node
+                        if _TRACE and self.published_at:
+                            _TRACE.append((node, item.next_seq,
+                                           time.monotonic() - self.published_at))
+                    continue
+                c = self.counters.get(node)
+                if c is None:
+                    c = self.counters[node] = _NodeCounters()
+                if isinstance(item, tuple) and len(item) == 2 and isinstance(item[1], Frame):
+                    at, frame = item
+                    frames: tuple[Frame, ...] = (frame,)
+                    t_sub = max(at, model.now_ns)
+                else:
+                    frames, t_sub = item, t
+                for f in frames:
+                    status = model.submit(node, f, t_sub)
+                    if status is ok:
+                        c.submitted += 1
+                    else:
+                        c.rejected[status.value] += 1
+            # Wake the scheduler only if it must act sooner than it planned: events to
+            # publish, or (realtime) a wire event before its deadline. On a busy bus a
+            # new frame only joins the queue, and the wake would be wasted.
+            due = bool(self.events) or not realtime
+            if realtime and not due:
+                nxt = model.next_event_ns()
+                deadline = self.deadline_ns
+                due = nxt is not None and (deadline is None or nxt < deadline)
+        return due
 
     # -- deliveries -------------------------------------------------------------------------
 
@@ -685,28 +715,47 @@ class _Bus:
         return False
 
     def _lockstep_loop(self) -> None:
-        """Lockstep rounds: when every node is caught up, deliver up to one quantum of bus
-        time (never past any node's promise or the current world frame), then wait for the
-        nodes that were sent something. Deliveries nobody takes need no answer, so the
-        wire runs on through them in the same round.
+        """Lockstep: the round runs where its inputs arrive (:meth:`_step`, called by the
+        tx, token, fault and clock handlers on zenoh's threads); this thread only checks
+        the barrier deadline and publishes the stats."""
+        while not self._stop.is_set():
+            self._step()
+            self._forget_gone()
+            self.wake.wait(0.05)
+
+    def _kick(self) -> None:
+        """Something changed: lockstep, run a round if the wire may move; else wake the
+        realtime scheduler."""
+        if self.clock.mode is Mode.LOCKSTEP:
+            self._step()
+        else:
+            self.wake.set()
+
+    def _step(self) -> None:
+        """One lockstep round: if every node is caught up, deliver up to one quantum of bus
+        time (never past any node's promise or the current world frame) and publish it;
+        then the nodes that were sent something answer, and their Idle runs the next
+        round. Deliveries nobody takes need no answer, so the wire runs on through them in
+        the same round, and when nothing is owed up to where it may go, a ``TIME`` event
+        says so.
 
         Every node answers the deliveries it took at their bus time, and the wire only
         moves once all answers are in, so the order and timing on the bus follow from the
-        inputs alone: same scenario and seed, same bits.
+        inputs alone: same scenario and seed, same bits. Rounds are serialised (one at a
+        time, published in order) whichever thread runs them.
         """
+        if self._stop.is_set():
+            return
         model = self.model
         clock = self.clock
         cfg = self.arbiter.config
-        period_ns = int(cfg.stats_period_s * 1e9)
-        next_stats = time.monotonic_ns() + period_ns
-        waiting_since: float | None = None
-        while not self._stop.is_set():
-            self.wake.clear()
+        with self._step_lock:
             with self.lock:
                 events, self.events = self.events, []
                 deliveries: list[Delivery] = []
                 time_event = None
                 behind = self._behind()
+                waiting_since = self._waiting_since
                 if behind and waiting_since is not None and (
                         time.monotonic() - waiting_since > cfg.barrier_deadline_s):
                     # A node that does not answer (stopped, or never calls recv()) must not
@@ -719,7 +768,7 @@ class _Bus:
                 if not behind and waiting_since is not None:
                     self.round_wait_s += time.monotonic() - waiting_since
                     self.slowest[self.last_idle_node] += 1
-                    waiting_since = None
+                    self._waiting_since = None
                 if not behind:
                     horizon = clock.tick_ns + cfg.frame_ns if clock.ticks else 0
                     safe = min([horizon, *(p for _, p in self.idle.values())])
@@ -738,21 +787,18 @@ class _Bus:
                         # Nothing left to deliver up to safe and nobody to answer: every
                         # delivery up to there is out.
                         time_event = self.last_time_ns = safe
-                plan = self._plan(events, deliveries, time_event)
-                if self._behind():
-                    waiting_since = self.published_at = time.monotonic()
+                plan = self._plan(events, deliveries, time_event) if (
+                    events or deliveries or time_event is not None) else []
+                if deliveries and self._behind():
+                    self._waiting_since = self.published_at = time.monotonic()
                 flush = time_event is not None or self.log_deliveries >= LOG_FLUSH_DELIVERIES
                 log_payloads = self._take_log() if flush and self.log_items else []
-            if not self._publish(plan, log_payloads):
-                return
+            if plan or log_payloads:
+                self._publish(plan, log_payloads)
             mono = time.monotonic_ns()
-            if mono >= next_stats:
+            if mono >= self._next_stats:
                 self._publish_stats()
-                self._forget_gone()
-                next_stats = max(next_stats + period_ns, mono)
-            if deliveries and waiting_since is None:
-                continue  # nobody to wait for: the wire may go on at once
-            self.wake.wait(min(0.05, max(0.0, (next_stats - mono) / 1e9)))
+                self._next_stats = max(self._next_stats + self._stats_period_ns, mono)
 
     # -- stats ------------------------------------------------------------------------------
 
@@ -884,7 +930,7 @@ class Arbiter:
             return
         if self.clock.on_tick(tick.sim_time_ns):
             for bus in self.buses.values():
-                bus.wake.set()
+                bus._kick()
 
     def ready_line(self) -> str:
         """The machine-readable line printed once the arbiter serves its buses."""

@@ -123,7 +123,6 @@ log = logging.getLogger(__name__)
 ENV_ENDPOINT = "ANTS_HIL_ENDPOINT"
 ENV_RUN = "ANTS_HIL_RUN"
 DEFAULT_RUN = "dev"
-RX_CHANNEL_SAMPLES = 4096  # zenoh-side buffer of rx messages (each a batch of frames)
 _FD_LENGTHS = frozenset(CAN_FD_LENGTHS)
 _MAX_STD_ID = 0x7FF
 _MAX_EXT_ID = 0x1FFFFFFF
@@ -131,17 +130,17 @@ _MAX_EXT_ID = 0x1FFFFFFF
 
 _open_buses: weakref.WeakSet[HilBus] = weakref.WeakSet()
 
-# The rx thread hands frames to the app thread; with CPython's default 5 ms switch interval
-# a thread woken for a frame can wait that long for the GIL, which caps a lockstep bench
-# at a few hundred rounds a second. 0.1 ms (or $HIL_SWITCH_US) once a bus is opened.
+# zenoh's receiving thread hands frames to the app thread; with CPython's default 5 ms
+# switch interval either can wait that long for the GIL, which caps a lockstep bench at a
+# few hundred rounds a second. 0.1 ms (or $HIL_SWITCH_US) once a bus is opened.
 _SWITCH_INTERVAL_S = float(os.environ.get("HIL_SWITCH_US", "100")) / 1e6
 
 
 @atexit.register
 def _shutdown_open_buses() -> None:
-    # A bus left open at exit still has its rx thread blocked in zenoh (native code); if the
-    # interpreter finalised first, that thread would be killed mid-native-frame and abort
-    # the process. atexit runs before finalisation, so close what the user did not.
+    # A bus left open at exit still has zenoh threads that call into Python; if the
+    # interpreter finalised first, one could be killed mid-callback and abort the process.
+    # atexit runs before finalisation, so close what the user did not.
     for bus in list(_open_buses):
         bus.shutdown()
 
@@ -285,7 +284,6 @@ class HilBus(can.BusABC):
         os.set_blocking(self._wfd, False)
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
-        self._rx_thread: threading.Thread | None = None
         try:
             self._open(config, attach_timeout)
             if bitrate is not None and int(bitrate) != self.bitrate_bps:
@@ -329,18 +327,6 @@ class HilBus(can.BusABC):
                 f"{self.run!r}; {where}"
             )
         self._session_id = str(session.zid())
-        # A Rust-side channel drained by our own thread: the zenoh thread never waits for
-        # the GIL (a direct callback would), and a daemon thread never blocks exit.
-        rx_sub = session.declare_subscriber(
-            rx_key(self.run, self.channel) if self._route == ROUTE_ALL
-            else node_rx_key(self.run, self.channel, self.node, self._session_id),
-            zenoh.handlers.FifoChannel(RX_CHANNEL_SAMPLES),
-        )
-        self._entities.append(rx_sub)
-        self._entities.append(session.liveliness().declare_subscriber(
-            arbiter_token_key(self.run, self.channel),
-            zenoh.handlers.Callback(self._on_arbiter_token, indirect=False),
-        ))
         self._pub = session.declare_publisher(
             tx_key(self.run, self.channel, self.node),
             congestion_control=zenoh.CongestionControl.BLOCK,
@@ -348,11 +334,18 @@ class HilBus(can.BusABC):
             express=True,  # send at once, not batched with what follows: latency first
         )
         self._entities.append(self._pub)
-        self._rx_thread = threading.Thread(
-            target=self._rx_loop, args=(rx_sub.handler,), name=f"hilbus-{self.node}-rx",
-            daemon=True,
-        )
-        self._rx_thread.start()
+        # Batches are handled on zenoh's own receiving thread, as they arrive: a Python
+        # thread in between would cost every delivery one more thread wake-up (the slow
+        # part of a lockstep round trip). The handler only parses, queues and signals.
+        self._entities.append(session.declare_subscriber(
+            rx_key(self.run, self.channel) if self._route == ROUTE_ALL
+            else node_rx_key(self.run, self.channel, self.node, self._session_id),
+            zenoh.handlers.Callback(self._on_sample, indirect=False),
+        ))
+        self._entities.append(session.liveliness().declare_subscriber(
+            arbiter_token_key(self.run, self.channel),
+            zenoh.handlers.Callback(self._on_arbiter_token, indirect=False),
+        ))
         # Subscribed first, token second: the ATTACHED event cannot pass us by.
         self._entities.append(session.liveliness().declare_token(
             node_token_key(self.run, self.channel, self.node, self._session_id, self._route)
@@ -415,16 +408,8 @@ class HilBus(can.BusABC):
 
     # -- receiving --------------------------------------------------------------------------
 
-    def _rx_loop(self, handler: Any) -> None:
-        """Turn rx batches into Messages (runs on this bus's own daemon thread)."""
-        while True:
-            try:
-                sample = handler.recv()
-            except zenoh.ZError:
-                return  # subscriber undeclared
-            self._on_sample(sample)
-
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Turn an rx batch into Messages, or follow a bus event (on zenoh's thread)."""
         payload = sample.payload.to_bytes()
         try:
             kind = payload[0] if payload else 0
@@ -472,7 +457,7 @@ class HilBus(can.BusABC):
             if flags & FLAG_ERROR:
                 self._follow_state(msg)
             elif filters and not matches(msg):
-                continue  # filtered here, on the rx thread: the app is not even woken
+                continue  # filtered here, on arrival: the app is not even woken
             msgs.append((msg, t_end))
         if t_end:
             self.bus_time_ns = t_end
@@ -732,8 +717,6 @@ class HilBus(can.BusABC):
         if self._session is not None:
             with contextlib.suppress(zenoh.ZError):
                 self._session.close()
-        if self._rx_thread is not None:
-            self._rx_thread.join(timeout=5)
         for fd in (self._rfd, self._wfd):
             with contextlib.suppress(OSError):
                 os.close(fd)
