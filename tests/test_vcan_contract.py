@@ -185,15 +185,16 @@ def test_own_messages(transport: Transport) -> None:
     echoing = transport.bus(receive_own_messages=True)
     quiet = transport.bus()
     watcher = transport.bus()
-    # The quiet node sends first (and with the lower id), so on every transport its frame
-    # is ahead of the echoing node's on the wire.
+    # The quiet node's frame is on the wire before the echoing node sends (two processes'
+    # sends race to the wire; seeing the frame arrive settles it).
     quiet.send(can.Message(arbitration_id=0x010, data=b"q", is_extended_id=False))
+    assert bytes(recv(watcher).data) == b"q"
     echoing.send(can.Message(arbitration_id=0x020, data=b"e", is_extended_id=False))
     first, second = recv(echoing), recv(echoing)
     assert (bytes(first.data), first.is_rx) == (b"q", True)
     assert (bytes(second.data), second.is_rx) == (b"e", False), "own echo, marked not-rx"
     assert bytes(recv(quiet).data) == b"e", "a node without receive_own_messages skips its own"
-    assert [bytes(recv(watcher).data) for _ in range(2)] == [b"q", b"e"], "same wire order"
+    assert bytes(recv(watcher).data) == b"e", "same wire order"
 
 
 def test_notifier_thread(transport: Transport) -> None:
