@@ -79,6 +79,7 @@ from hil import ConfigError, WireFormatError
 from hil.vcan import bits
 from hil.vcan.wire import (
     KIND_BARRIER,
+    KIND_BUNDLE,
     KIND_IDLE,
     KIND_SUBSCRIBE,
     KIND_TX_AT,
@@ -95,6 +96,7 @@ from hil.vcan.wire import (
     arbiter_token_key,
     fault_key,
     filters_match,
+    iter_bundle,
     log_key,
     node_rx_key,
     node_token_wildcard,
@@ -124,6 +126,7 @@ _BARRIER_KIND = bytes((KIND_BARRIER,))
 _TX_AT_KIND = bytes((KIND_TX_AT,))
 _IDLE_KIND = bytes((KIND_IDLE,))
 _SUBSCRIBE_KIND = bytes((KIND_SUBSCRIBE,))
+_BUNDLE_KIND = bytes((KIND_BUNDLE,))
 LOG_FLUSH_DELIVERIES = 4096  # lockstep: publish the log early if a frame brings this many
 _PR_SET_TIMERSLACK = 29  # linux/prctl.h
 
@@ -484,21 +487,31 @@ class _Bus:
         ok = SubmitStatus.OK
         realtime = self.clock.mode is Mode.REALTIME
         decoded: list[tuple[str, Any]] = []
+
+        def decode(node: str, payload: bytes) -> None:
+            head = payload[:1]
+            if head == _TX_AT_KIND:
+                decoded.append((node, unpack_tx_at(payload)))
+            elif head == _IDLE_KIND:
+                decoded.append((node, Idle.unpack(payload)))
+            elif head == _BARRIER_KIND:
+                decoded.append((node, Barrier.unpack(payload)))
+            elif head == _SUBSCRIBE_KIND:
+                decoded.append((node, Subscribe.unpack(payload)))
+            else:
+                decoded.append((node, TxBatch.unpack(payload).frames))
+
         for s in samples:
             node = str(s.key_expr).rpartition("/")[2]
             payload = s.payload.to_bytes()
             try:
-                head = payload[:1]
-                if head == _TX_AT_KIND:
-                    decoded.append((node, unpack_tx_at(payload)))
-                elif head == _IDLE_KIND:
-                    decoded.append((node, Idle.unpack(payload)))
-                elif head == _BARRIER_KIND:
-                    decoded.append((node, Barrier.unpack(payload)))
-                elif head == _SUBSCRIBE_KIND:
-                    decoded.append((node, Subscribe.unpack(payload)))
+                if payload[:1] == _BUNDLE_KIND:
+                    for part in iter_bundle(payload):
+                        if part[:1] == _BUNDLE_KIND:
+                            raise WireFormatError("a bundle inside a bundle")
+                        decode(node, part)
                 else:
-                    decoded.append((node, TxBatch.unpack(payload).frames))
+                    decode(node, payload)
             except WireFormatError as exc:
                 with self.lock:
                     self.malformed_payloads += 1

@@ -108,6 +108,7 @@ from hil.vcan.wire import (
     iter_rx_records,
     node_rx_key,
     node_token_key,
+    pack_bundle,
     pack_tx_at,
     pack_tx_frame,
     rx_key,
@@ -279,6 +280,11 @@ class HilBus(can.BusABC):
         self._promise = 0 if lockstep_ticked else NEVER_NS
         self._app_waiting = False
         self._idle_sent: tuple[int, int] | None = None
+        # Lockstep: frames sent while an Idle is sure to follow (in answer to a delivery,
+        # or by a ticked node before its lockstep_ready) travel with it, in one message.
+        self._ticked = bool(lockstep_ticked)
+        self._in_reaction = False  # recv() handed the app a delivery; no Idle since
+        self._held: list[bytes] = []
         self._rfd, self._wfd = os.pipe()
         os.set_blocking(self._rfd, False)
         os.set_blocking(self._wfd, False)
@@ -473,17 +479,27 @@ class HilBus(can.BusABC):
 
     def _report_idle_locked(self, nothing_new: bool = False) -> None:
         """Lockstep: tell the arbiter we are caught up — the app waits in recv() with
-        nothing queued, or a batch brought it nothing while its queue was empty."""
+        nothing queued, or a batch brought it nothing while its queue was empty — with
+        the frames held for this moment in the same message."""
         if self.mode is not Mode.LOCKSTEP or self._rx_queue:
             return
         if not (self._app_waiting or nothing_new):
             return
+        if self._app_waiting:
+            self._in_reaction = False
         state = (self._seen_seq, self._promise)
-        if state == self._idle_sent or self._closed:
+        if state != self._idle_sent and not self._closed:
+            self._idle_sent = state
+            self._held.append(Idle(*state).pack())
+        self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        """Send the held messages, as one (a bundle) if there are several."""
+        held, self._held = self._held, []
+        if not held or self._closed:
             return
-        self._idle_sent = state
         with contextlib.suppress(zenoh.ZError):
-            self._pub.put(Idle(*state).pack())
+            self._pub.put(held[0] if len(held) == 1 else pack_bundle(held))
 
     def lockstep_ready(self, until_ns: int) -> None:
         """Promise the lockstep arbiter: unprompted, this node sends nothing that enters
@@ -572,6 +588,7 @@ class HilBus(can.BusABC):
                     msg, t_end = q.popleft()
                     self._consumed_t_end = t_end
                     self._app_waiting = False
+                    self._in_reaction = True
                     if not q:
                         with contextlib.suppress(OSError):  # EAGAIN; EBADF once closed
                             os.read(self._rfd, 64)
@@ -623,7 +640,14 @@ class HilBus(can.BusABC):
                 # answers), or the frame's own timestamp if that lies later (SO_TXTIME).
                 # Both are deterministic; the wall clock never enters.
                 at = max(self._consumed_t_end, round(msg.timestamp * 1e9))
-                self._pub.put(pack_tx_at(at, msg.arbitration_id, flags, msg.dlc, data))
+                payload = pack_tx_at(at, msg.arbitration_id, flags, msg.dlc, data)
+                with self._rx_lock:
+                    self._held.append(payload)
+                    # An Idle is sure to follow an answer (the app's next recv()) and a
+                    # ticked node's frames (its lockstep_ready()): they go with it. Any
+                    # other frame goes now.
+                    if not (self._in_reaction or self._ticked):
+                        self._flush_locked()
             else:
                 self._pub.put(pack_tx_frame(msg.arbitration_id, flags, msg.dlc, data))
         except zenoh.ZError as exc:
@@ -663,7 +687,9 @@ class HilBus(can.BusABC):
             token = self._barrier_token
             self._barriers[str(token)] = done
         try:
-            self._pub.put(Barrier(token).pack())
+            with self._rx_lock:
+                self._held.append(Barrier(token).pack())  # behind everything sent before
+                self._flush_locked()
             if not done.wait(timeout):
                 raise VcanOperationError(
                     f"the arbiter of {self.channel} did not confirm a barrier in {timeout} s")
@@ -707,6 +733,7 @@ class HilBus(can.BusABC):
         if self._closed:
             return
         with self._rx_lock:
+            self._flush_locked()  # what the app has sent goes out before the node leaves
             self._closed = True
             with contextlib.suppress(OSError):
                 os.write(self._wfd, b"\x01")  # wake any recv() blocked in select

@@ -41,6 +41,11 @@ Lockstep only, node → arbiter on the ``tx`` key: ``TxAt`` (kind 5) is one fram
 bus time at which it enters arbitration (:func:`pack_tx_at`); ``Idle`` (kind 6) says the
 node has handled every delivery before a seq and what it promises (:class:`Idle`).
 
+``Bundle`` (kind 8, node → arbiter): ``u16 count``, then per message ``u16 length``
+and the message (a ``TxAt``, ``Idle``, ``Subscribe``…), taken in order as if sent one by
+one. A lockstep node sends the frames it answers a delivery with and the ``Idle`` that
+follows them as one bundle: one message instead of one per frame.
+
 Routes. A node on the ``all`` route (:data:`ROUTE_ALL`: no filters, own echo wanted)
 takes the bus's one ``rx`` stream, every delivery of the wire. A node on the ``own`` route
 (:data:`ROUTE_OWN`) tells the arbiter its acceptance filters and whether it wants its own
@@ -81,6 +86,7 @@ __all__ = [
     "FLAG_FD",
     "FLAG_REMOTE",
     "KIND_BARRIER",
+    "KIND_BUNDLE",
     "KIND_EVENT",
     "KIND_IDLE",
     "KIND_RX",
@@ -108,11 +114,13 @@ __all__ = [
     "filters_from_python_can",
     "filters_match",
     "frame_flags",
+    "iter_bundle",
     "iter_rx_records",
     "log_key",
     "node_rx_key",
     "node_token_key",
     "node_token_wildcard",
+    "pack_bundle",
     "pack_fault_rule",
     "pack_rx_batch",
     "pack_stats",
@@ -137,6 +145,7 @@ KIND_BARRIER = 4
 KIND_TX_AT = 5  # lockstep: one frame with the bus time it is to enter arbitration
 KIND_IDLE = 6  # lockstep: "I have handled every delivery before seq, and promise …"
 KIND_SUBSCRIBE = 7  # "own" route: what this node takes from the wire
+KIND_BUNDLE = 8  # several node → arbiter messages in one (lockstep: answers and Idle)
 
 ROUTE_ALL = "all"  # the node reads the bus's rx stream (every delivery)
 ROUTE_OWN = "own"  # the node reads its own stream (what its filters pass)
@@ -164,6 +173,7 @@ _TX_AT = struct.Struct("<BBqIBBB")  # kind, version, at_ns, arbitration_id, flag
 _IDLE = struct.Struct("<BBQq")  # kind, version, next_seq, promise_ns
 _SUBSCRIBE = struct.Struct("<BBBH")  # kind, version, flags, filter count
 _FILTER = struct.Struct("<IIB")  # can_id, can_mask, extended (0 no, 1 yes, 2 either)
+_PART = struct.Struct("<H")  # bundle: length of the next message
 SUB_RECEIVE_OWN = 0x01
 SUB_WANT_TIME = 0x02
 
@@ -480,6 +490,35 @@ class Subscribe:
         if any(ext > 2 for _, _, ext in filters):
             raise WireFormatError("Subscribe filter has an unknown extended value")
         return cls(filters or None, bool(flags & SUB_RECEIVE_OWN), bool(flags & SUB_WANT_TIME))
+
+
+def pack_bundle(messages: Sequence[bytes]) -> bytes:
+    """Several node → arbiter messages as one :data:`KIND_BUNDLE` payload."""
+    return _HEAD.pack(KIND_BUNDLE, SCHEMA_VERSION, len(messages)) + b"".join(
+        _PART.pack(len(m)) + m for m in messages)
+
+
+def iter_bundle(payload: bytes) -> Iterator[bytes]:
+    """The messages of a bundle, in order; raises :class:`hil.WireFormatError` when it is
+    malformed (possibly after yielding the messages before the defect)."""
+    try:
+        kind, version, count = _HEAD.unpack_from(payload, 0)
+    except struct.error:
+        raise WireFormatError(f"Bundle header needs 4 bytes, got {len(payload)}") from None
+    if kind != KIND_BUNDLE or version != SCHEMA_VERSION:
+        raise WireFormatError(f"expected Bundle (kind {KIND_BUNDLE}), got kind {kind} v{version}")
+    offset, end = _HEAD.size, len(payload)
+    for _ in range(count):
+        if offset + _PART.size > end:
+            raise WireFormatError("Bundle truncated in a length")
+        (n,) = _PART.unpack_from(payload, offset)
+        offset += _PART.size
+        if offset + n > end:
+            raise WireFormatError("Bundle truncated in a message")
+        yield payload[offset:offset + n]
+        offset += n
+    if offset != end:
+        raise WireFormatError(f"Bundle has {end - offset} trailing bytes")
 
 
 @dataclass(frozen=True)
