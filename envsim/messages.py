@@ -12,6 +12,7 @@ Keys (all under ``ants/<run>/``, see :func:`envsim.wire.key`)::
     sense/<sail>/sunsensor     SunSensorImage  world → the sail's sun-sensor device
     act/<sail>/actuator        Actuation       actuator → world: the turning of a frame
     truth                      Truth           world → recorder: every body, every frame
+                                               (binary: it is per frame, not low-rate)
     world/status               WorldStatus     world → launcher: progress, missed deadlines
     ctl/start                  (empty)         launcher → world: every process is up
     proc/<name>                liveliness token of a running process
@@ -155,29 +156,61 @@ class BodyTruth:
     irradiance_w_m2: float
 
 
-def _tuples(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-
-
 @dataclass(frozen=True)
-class Truth(_JsonMessage):
-    """Every body at the start of the frame at ``sim_time_ns``, for the recorder only."""
+class Truth:
+    """Every body at the start of the frame at ``sim_time_ns``, for the recorder only.
 
-    KIND: ClassVar[str] = "truth"
+    Binary, little-endian: ``u8 kind (0x23), u8 version, i64 sim_time_ns,
+    u32 missed_deadlines, u16 body count``, then per body ``u8 name length, name (UTF-8),
+    13 × f64 (pos_m, vel_m_s, normal_local, theta_deg, cone_deg, drag_m_s2, lift_m_s2),
+    u8 turning, u8 sun_visible, 3 × f64 (sun_alpha_deg, sun_beta_deg, irradiance_w_m2)``.
+    Doubles travel as they are, so the recorder writes the same digits the world computed.
+    """
+
+    KIND: ClassVar[int] = 0x23
+    VERSION: ClassVar[int] = 1
+    _HEAD: ClassVar[struct.Struct] = struct.Struct("<BBqIH")
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<13dBB3d")
 
     sim_time_ns: int
     bodies: tuple[BodyTruth, ...]
     missed_deadlines: int = 0
 
+    def pack(self) -> bytes:
+        """Encode (layout in the class docstring)."""
+        parts = [self._HEAD.pack(self.KIND, self.VERSION, self.sim_time_ns,
+                                 self.missed_deadlines, len(self.bodies))]
+        body = self._BODY.pack
+        for b in self.bodies:
+            name = b.name.encode()
+            parts.append(bytes((len(name),)) + name)
+            parts.append(body(*b.pos_m, *b.vel_m_s, *b.normal_local, b.theta_deg, b.cone_deg,
+                              b.drag_m_s2, b.lift_m_s2, b.turning, b.sun_visible,
+                              b.sun_alpha_deg, b.sun_beta_deg, b.irradiance_w_m2))
+        return b"".join(parts)
+
     @classmethod
     def unpack(cls, payload: bytes) -> Truth:
         """Decode :meth:`pack`'s bytes."""
-        d = cls._fields(payload)
+        _check_header(payload, cls.KIND, cls.VERSION, "Truth")
         try:
-            bodies = tuple(BodyTruth(**_tuples(b)) for b in d["bodies"])
-            return cls(int(d["sim_time_ns"]), bodies, int(d.get("missed_deadlines", 0)))
-        except (KeyError, TypeError) as exc:
-            raise WireFormatError(f"Truth: bad fields ({exc})") from None
+            _, _, t, missed, n = cls._HEAD.unpack_from(payload)
+            offset = cls._HEAD.size
+            bodies = []
+            for _ in range(n):
+                k = payload[offset]
+                name = bytes(payload[offset + 1:offset + 1 + k]).decode()
+                offset += 1 + k
+                v = cls._BODY.unpack_from(payload, offset)
+                offset += cls._BODY.size
+                bodies.append(BodyTruth(name, (v[0], v[1], v[2]), (v[3], v[4], v[5]),
+                                        (v[6], v[7], v[8]), v[9], v[10], v[11], v[12], v[13],
+                                        bool(v[14]), v[15], v[16], v[17]))
+        except (struct.error, IndexError, UnicodeDecodeError) as exc:
+            raise WireFormatError(f"Truth: truncated or malformed ({exc})") from None
+        if offset != len(payload):
+            raise WireFormatError(f"Truth: {len(payload) - offset} trailing bytes")
+        return cls(t, tuple(bodies), missed)
 
 
 @dataclass(frozen=True)

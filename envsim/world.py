@@ -178,33 +178,45 @@ class World:
 
     def truth(self, sun_truths: dict[int, Any], missed: int = 0) -> Truth:
         """Every body's true state at the start of this frame, with the turning it gets."""
+        return self.truth_of(self.snapshot(sun_truths, missed))
+
+    def snapshot(self, sun_truths: dict[int, Any], missed: int = 0) -> _Snapshot:
+        """What :meth:`truth_of` needs, copied now (cheap), so the truth of this frame can
+        be built after the next has begun."""
         s = self.sim.state
-        coef = light_coefficients(s.normal_local, s.light_k_m_s2, s.reflectivity)
-        a_light = light_accel(s.pos_m, coef, self.sim.constants.au_m)
-        drag, lift = drag_lift_components(s.pos_m, a_light)
-        normals = s.normal_local
+        return _Snapshot(s.t_ns, s.pos_m.copy(), s.vel_m_s.copy(), s.normal_local.copy(),
+                         s.light_k_m_s2.copy(), s.reflectivity.copy(), list(self.turnings),
+                         dict(sun_truths), missed)
+
+    def truth_of(self, snap: _Snapshot) -> Truth:
+        """The :class:`Truth` of a :meth:`snapshot`."""
+        coef = light_coefficients(snap.normal_local, snap.light_k_m_s2, snap.reflectivity)
+        a_light = light_accel(snap.pos_m, coef, self.sim.constants.au_m)
+        drag, lift = drag_lift_components(snap.pos_m, a_light)
+        normals = snap.normal_local
         thetas = np.degrees(theta_rad(normals))
         cones = np.degrees(cone_angle_rad(normals))
+        # One conversion per array, not per element (same float values as float(x)).
+        pos, vel, nrm = snap.pos_m.tolist(), snap.vel_m_s.tolist(), normals.tolist()
+        thetas_l, cones_l, drag_l, lift_l = (thetas.tolist(), cones.tolist(), drag.tolist(),
+                                             lift.tolist())
+        au_m = self.sim.constants.au_m
+        turnings = snap.turnings
         bodies = []
         for i, name in enumerate(self.names):
-            st = sun_truths.get(i)
+            st = snap.sun_truths.get(i)
             visible = st is not None and bool(st.visible)
+            r = float(np.linalg.norm(snap.pos_m[i]))
             bodies.append(BodyTruth(
-                name=name,
-                pos_m=tuple(float(x) for x in s.pos_m[i]),  # type: ignore[arg-type]
-                vel_m_s=tuple(float(x) for x in s.vel_m_s[i]),  # type: ignore[arg-type]
-                normal_local=tuple(float(x) for x in normals[i]),  # type: ignore[arg-type]
-                theta_deg=float(thetas[i]),
-                cone_deg=float(cones[i]),
-                drag_m_s2=float(drag[i]),
-                lift_m_s2=float(lift[i]),
-                turning=self.turnings[i] if i < len(self.turnings) else 0,
-                sun_visible=visible,
-                sun_alpha_deg=math.degrees(st.alpha_rad) if st is not None and visible else 0.0,
-                sun_beta_deg=math.degrees(st.beta_rad) if st is not None and visible else 0.0,
-                irradiance_w_m2=self.irradiance_w_m2(i),
+                name, tuple(pos[i]), tuple(vel[i]), tuple(nrm[i]),
+                thetas_l[i], cones_l[i], drag_l[i], lift_l[i],
+                turnings[i] if i < len(turnings) else 0,
+                visible,
+                math.degrees(st.alpha_rad) if st is not None and visible else 0.0,
+                math.degrees(st.beta_rad) if st is not None and visible else 0.0,
+                IRRADIANCE_1AU_W_M2 * (au_m / r) ** 2,
             ))
-        return Truth(self.t_ns, tuple(bodies), missed)
+        return Truth(snap.t_ns, tuple(bodies), snap.missed)
 
     def step(self) -> None:
         """Apply this frame's turnings (the paper's one per second), then advance one frame."""
@@ -214,6 +226,21 @@ class World:
         self.sim.step(self.steps_per_frame)
         self.turnings = [0] * len(self.cfg.sails)
         self.frames += 1
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """The state a frame's truth is made of (see :meth:`World.snapshot`)."""
+
+    t_ns: int
+    pos_m: np.ndarray
+    vel_m_s: np.ndarray
+    normal_local: np.ndarray
+    light_k_m_s2: np.ndarray
+    reflectivity: np.ndarray
+    turnings: list[int]
+    sun_truths: dict[int, Any]
+    missed: int
 
 
 # -- process ---------------------------------------------------------------------------------
@@ -291,6 +318,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         actuated = [i for i, s in enumerate(cfg.sails) if "actuator" in s.devices]
         n_frames = -(-cfg.duration_ns // cfg.frame_ns)
         missed = 0
+
+        def publish_record(snap: _Snapshot, t_ns: int, frames: int, missed_now: int) -> None:
+            pub_truth.put(world.truth_of(snap).pack())
+            pub_status.put(WorldStatus(t_ns, frames, missed_now, False).pack())
+
+        record: tuple[_Snapshot, int, int, int] | None = None
         wall0 = time.monotonic()
         for k in range(n_frames):
             if stop.is_set():
@@ -303,6 +336,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     img, st = world.sense_sunsensor(i)
                     sun_truths[i] = st
                     pub_sense[s.name].put(img.pack())
+            if record is not None:
+                # The record of the frame before, made while this one runs (it is not on
+                # the way from one tick to the next).
+                publish_record(*record)
+                record = None
             if cfg.time_mode == "lockstep":
                 deadline = time.monotonic() + cfg.deadline_ms / 1000.0
                 with box.cond:
@@ -327,9 +365,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 a = acts.get(cfg.sails[i].name)
                 if a is not None:
                     world.actuate(i, a.turning, a.step_deg)
-            pub_truth.put(world.truth(sun_truths, missed).pack())
+            snap = world.snapshot(sun_truths, missed)
             world.step()
-            pub_status.put(WorldStatus(world.t_ns, world.frames, missed, False).pack())
+            record = (snap, world.t_ns, world.frames, missed)
+        if record is not None:
+            publish_record(*record)
         done = world.t_ns >= cfg.duration_ns
         pub_status.put(WorldStatus(world.t_ns, world.frames, missed, done,
                                    "finished" if done else "stopped").pack())
