@@ -40,6 +40,7 @@ from envsim.render.sunsensor import (
 from envsim.sim import NS_PER_S, Simulation
 
 IRRADIANCE_1AU_W_M2 = 1361.0
+STATUS_PERIOD_S = 0.1  # wall seconds between progress statuses
 
 
 @dataclass(frozen=True)
@@ -319,9 +320,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         n_frames = -(-cfg.duration_ns // cfg.frame_ns)
         missed = 0
 
+        status_at = [0.0]  # wall time of the last progress status
+
         def publish_record(snap: _Snapshot, t_ns: int, frames: int, missed_now: int) -> None:
             pub_truth.put(world.truth_of(snap).pack())
-            pub_status.put(WorldStatus(t_ns, frames, missed_now, False).pack())
+            # Progress for the launcher's bar (it redraws 5 times a second): 10 a second is
+            # plenty, and one message a frame fewer. The last status is always sent.
+            now = time.monotonic()
+            if now - status_at[0] >= STATUS_PERIOD_S:
+                status_at[0] = now
+                pub_status.put(WorldStatus(t_ns, frames, missed_now, False).pack())
 
         record: tuple[_Snapshot, int, int, int] | None = None
         wall0 = time.monotonic()
