@@ -22,13 +22,21 @@ E2E_LIMIT_ID = 0x500  # ids below carry Crc (byte 0) and Counter (low nibble of 
 HEARTBEAT_BASE = 0x700
 
 
+def _crc8_step(crc: int) -> int:
+    for _ in range(8):
+        crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc
+
+
+_CRC8_TABLE = bytes(_crc8_step(i) for i in range(256))  # one lookup per byte, not 8 shifts
+
+
 def crc8(data: bytes | bytearray) -> int:
     """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, final XOR 0xFF."""
     crc = 0xFF
+    table = _CRC8_TABLE
     for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        crc = table[crc ^ byte]
     return crc ^ 0xFF
 
 
