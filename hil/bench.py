@@ -413,16 +413,84 @@ def _loop_scenario(n_sails: int, duration_s: float) -> str:
     return "\n".join(lines)
 
 
+def _cpu_by_stage(cpu_s: dict[str, float]) -> dict[str, float]:
+    """A run's per-process CPU seconds grouped by what the processes are."""
+    out: dict[str, float] = {}
+    for name, sec in cpu_s.items():
+        kind = name.rsplit("-", 1)[-1] if "-" in name else name
+        label = {"world": "world (physics, rendering, truth)",
+                 "arbiter": "bus arbiters (wire model, lockstep rounds) + zenoh router",
+                 "fsw": "flight software", "clock": "device: sail clock",
+                 "actuator": "device: attitude actuator", "sunsensor": "device: sun sensor",
+                 "launcher": "launcher (recording telemetry and CAN logs)"}.get(kind, kind)
+        out[label] = out.get(label, 0.0) + sec
+    return out
+
+
+def inprocess_figures(sc: Any, frames: int) -> dict[str, Any]:
+    """The same scenario's frames in one process with no zenoh (:mod:`hil.inprocess`):
+    the computing a frame needs, by stage, without any messaging. ms per frame."""
+    from collections import defaultdict
+
+    from hil.inprocess import InProcessBench
+
+    b = InProcessBench(sc)
+    b.world.warm_up()
+    b.run(3)  # first frames: caches, lazily compiled paths
+    acc: dict[str, float] = defaultdict(float)
+    clock = time.perf_counter
+
+    def timed(stage: str, fn: Any) -> Any:
+        def wrapper(*a: Any, **k: Any) -> Any:
+            t0 = clock()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc[stage] += clock() - t0
+        return wrapper
+
+    w = b.world
+    w.sense_sunsensor = timed("render (sun sensor images)", w.sense_sunsensor)  # type: ignore[method-assign]
+    w.truth = timed("world (physics, truth)", w.truth)  # type: ignore[method-assign]
+    w.step = timed("world (physics, truth)", w.step)  # type: ignore[method-assign]
+    for bus, devs in zip(b.buses, b.devices, strict=True):
+        for verb in ("advance", "submit", "next_event_ns"):
+            setattr(bus.wire, verb, timed("CAN wire model", getattr(bus.wire, verb)))
+        for node, handler in bus.handlers.items():
+            bus.handlers[node] = timed("flight software" if node == "fsw" else "devices",
+                                       handler)
+        for dev in devs.values():
+            for verb in ("on_tick", "on_image"):
+                if hasattr(dev, verb):
+                    setattr(dev, verb, timed("devices", getattr(dev, verb)))
+    t0 = clock()
+    b.run(frames)
+    total = clock() - t0
+    stages = {k: 1e3 * v / frames for k, v in sorted(acc.items())}
+    stages["bench loop (scheduling frames)"] = 1e3 * total / frames - sum(stages.values())
+    return {"ms_per_frame": 1e3 * total / frames, "realtime_factor": frames / total,
+            "stage_ms_per_frame": stages}
+
+
 def loop_figures(n_sails: int, duration_s: float, workdir: Path) -> dict[str, Any]:
     """Run ``n_sails`` sails (each: world share, 3 devices, a bus, flight software) in
-    lockstep for ``duration_s`` sim seconds; return the speed and where the time went."""
-    from envsim.render.sunsensor import bench_sunsensor
+    lockstep for ``duration_s`` sim seconds; return the speed and where the time went:
+    each process's CPU per frame while the run ran, the wall time the arbiters waited for
+    answers, and the same frames computed in one process without zenoh."""
     from hil.launcher import Run
     from hil.scenario import load
 
+    machine: list[tuple[int, int]] = []
+
+    class MeasuredRun(Run):
+        def _cpu_now(self) -> dict[str, float]:
+            machine.append(_machine_cpu())  # at the run's start and at its end
+            return super()._cpu_now()
+
     path = workdir / f"loop{n_sails}.toml"
     path.write_text(_loop_scenario(n_sails, duration_s))
-    run = Run(load(path), workdir / f"loop{n_sails}")
+    sc = load(path)
+    run = MeasuredRun(sc, workdir / f"loop{n_sails}")
     run.progress_stream = open(os.devnull, "w")  # noqa: SIM115 - closed with the run
     status = run.execute()
     s = run.summary
@@ -430,8 +498,15 @@ def loop_figures(n_sails: int, duration_s: float, workdir: Path) -> dict[str, An
     rounds = sum(b.get("lockstep_rounds") or 0 for b in buses)
     wait_s = sum(b.get("lockstep_round_wait_s") or 0.0 for b in buses)
     frames = max(1, s["frames"])
-    render_us = bench_sunsensor()["render_us"] or 0.0
     wall = s["wall_seconds"]
+    cpu = _cpu_by_stage(s.get("cpu_seconds", {}))
+    ours_s = sum(cpu.values())
+    busy = 0.0
+    if len(machine) >= 2:
+        (b0, t0), (b1, t1) = machine[0], machine[-1]
+        busy = (b1 - b0) / max(1, t1 - t0)
+    cores = os.cpu_count() or 1
+    inproc = inprocess_figures(sc, max(10, min(frames, 60)))
     return {
         "sails": n_sails,
         "status": status,
@@ -442,14 +517,19 @@ def loop_figures(n_sails: int, duration_s: float, workdir: Path) -> dict[str, An
         "target": LOOP_TARGETS.get(n_sails),
         "missed_deadlines": s["missed_deadlines"],
         "wall_ms_per_frame": 1e3 * wall / frames,
+        "cpu_ms_per_frame": {k: 1e3 * v / frames for k, v in cpu.items()},
+        "cpu_cores_used": ours_s / wall,
+        "machine_busy": busy,  # share of all CPUs busy during the run (everything)
+        "others_busy": max(0.0, busy - ours_s / (wall * cores)),
         "stage_ms_per_frame": {
-            "render (sun sensor, in the world)": n_sails * render_us / 1e3,
-            "CAN lockstep rounds (arbiter waiting on nodes: zenoh hops + device and flight "
-            "software reactions), summed over buses": 1e3 * wait_s / frames,
+            "CAN lockstep rounds (arbiters waiting for the nodes they delivered to: zenoh "
+            "hops + device and flight software reactions), summed over buses":
+                1e3 * wait_s / frames,
         },
         "rounds_per_frame_per_bus": rounds / frames / n_sails,
         "last_to_catch_up": {k: v for b in buses
                              for k, v in (b.get("lockstep_last_to_catch_up") or {}).items()},
+        "in_process": inproc,
     }
 
 
@@ -464,7 +544,7 @@ def _loop_bench(args: argparse.Namespace) -> int:
         print(json.dumps({"loop": results, "references": REFERENCES}, indent=1))
         return 0
     print("hil bench loop: lockstep, every process real (world, devices, buses, flight "
-          "software)")
+          f"software); {os.cpu_count()} CPUs")
     for r in results:
         target = r["target"]
         verdict = "" if target is None else (
@@ -473,8 +553,18 @@ def _loop_bench(args: argparse.Namespace) -> int:
               f"{r['wall_ms_per_frame']:.2f} ms per 1-s frame, "
               f"{r['rounds_per_frame_per_bus']:.1f} lockstep rounds/frame/bus, "
               f"{r['missed_deadlines']} missed deadlines{verdict}")
+        print(f"        CPU per frame while running ({r['cpu_cores_used']:.2f} of "
+              f"{os.cpu_count()} cores; others on the machine used "
+              f"{r['others_busy']:.0%} of it):")
+        for stage, ms in sorted(r["cpu_ms_per_frame"].items(), key=lambda kv: -kv[1]):
+            print(f"        {ms:8.3f} ms  {stage}")
         for stage, ms in r["stage_ms_per_frame"].items():
-            print(f"        {ms:8.3f} ms/frame  {stage}")
+            print(f"        {ms:8.3f} ms  wall: {stage}")
+        ip = r["in_process"]
+        print(f"        the same frames in one process, no zenoh: {ip['ms_per_frame']:.3f} ms "
+              f"per frame ({ip['realtime_factor']:.0f}× real time):")
+        for stage, ms in ip["stage_ms_per_frame"].items():
+            print(f"        {ms:8.3f} ms  {stage}")
     print(f"  references: {REFERENCES}")
     return 0
 

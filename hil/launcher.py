@@ -200,6 +200,26 @@ class Launcher:
                 self.arbiter.wait()
 
 
+def process_cpu_s(pid: int) -> float | None:
+    """CPU seconds a running process has used so far, all its threads (Linux; else None).
+
+    From ``/proc/<pid>/task/*/schedstat`` (nanoseconds), not the 10-ms ticks of
+    ``/proc/<pid>/stat``: a bench process uses a few ms a second.
+    """
+    total = 0
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    for t in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{t}/schedstat") as f:
+                total += int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue  # a thread that ended meanwhile
+    return total / 1e9
+
+
 def _signal(pid: int, sig: int) -> None:
     # Only our own children, by PID; one that already went is fine.
     with contextlib.suppress(ProcessLookupError):
@@ -303,6 +323,8 @@ class Run(Launcher):
         self.bus_stats: dict[str, dict[str, Any]] = {}
         self.pending_estimates: dict[int, list[tuple[str, dict[str, Any]]]] = {}
         self.bus_time_ns: dict[str, int] = {}
+        self._cpu_start: dict[str, float] = {}
+        self.cpu_seconds: dict[str, float] = {}  # per process, while the run ran
         self._drained = threading.Condition()
         self._match_lock = threading.Lock()  # truth and bus frames come on different threads
         self.finished = threading.Event()
@@ -482,6 +504,7 @@ class Run(Launcher):
                 session.put(key(self.run_id, "ctl", "start"), b"",
                             congestion_control=zenoh.CongestionControl.BLOCK)
                 self.run_wall_start = time.monotonic()
+                self._cpu_start = self._cpu_now()
                 self.events("run_start", sim_time_ns=0,
                             startup_s=round(self.run_wall_start - self.wall_start, 3))
                 while True:
@@ -507,6 +530,9 @@ class Run(Launcher):
                 if self.outcome == "finished" and self.sc.data["run"]["time_mode"] == "lockstep":
                     self._await_buses_drained(duration_ns)
                 self.wall_end = time.monotonic()
+                cpu = self._cpu_now()
+                self.cpu_seconds = {name: cpu[name] - t0 for name, t0 in self._cpu_start.items()
+                                    if name in cpu}
                 self._collect_bus_stats(session)
                 for s in subs:
                     s.undeclare()
@@ -574,6 +600,19 @@ class Run(Launcher):
                                    f"{sorted(missing) + sorted(fsw_channels - fsw_up)}")
                 cond.wait(0.1)
 
+    def _cpu_now(self) -> dict[str, float]:
+        """CPU seconds used so far by every process of the run, the launcher included."""
+        pids = {c.proc.name: c.popen.pid for c in self.children}
+        if self.arbiter is not None:
+            pids["arbiter"] = self.arbiter.pid
+        pids["launcher"] = os.getpid()
+        out = {}
+        for name, pid in pids.items():
+            s = process_cpu_s(pid)
+            if s is not None:
+                out[name] = s
+        return out
+
     def _dead_child(self) -> Child | None:
         for c in self.children:
             if c.exit_code is None and c.popen.poll() is not None:
@@ -624,6 +663,9 @@ class Run(Launcher):
             "missed_deadlines": st.missed_deadlines if st else 0,
             "processes": [{"name": c.proc.name, "pid": c.popen.pid, "role": c.proc.role,
                            "exit_code": c.exit_code} for c in self.children],
+            # CPU each process used from the start of the run to its end (startup left out;
+            # "arbiter" hosts the buses and the zenoh router, "launcher" records).
+            "cpu_seconds": dict(self.cpu_seconds),
             "buses": {name: {"frames": self.recorder.frames.get(name, 0),
                              **stats_by_bus.get(name, {})}
                       for name in self.recorder.sail_names},
