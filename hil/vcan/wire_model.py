@@ -634,11 +634,21 @@ class WireModel:
         best: int | None = None
         contenders: list[tuple[_Node, _Pending, int]] = []
         bf = self._bus_free
+        bus_off = NodeState.BUS_OFF
         for n in self._nodes.values():
-            c = self._candidate(n, bf)
-            if c is None:
-                continue
-            t, pend = c
+            if n.babble or n.xcvr_off or n.fc.state is bus_off:
+                c = self._candidate(n, bf)
+                if c is None:
+                    continue
+                t, pend = c
+            else:
+                # The common case, _candidate and _earliest inlined (this runs for every
+                # node at every wire event): no babble, no transceiver windows, not bus-off.
+                q = n.queue
+                if not q:
+                    continue
+                pend = q[0]
+                t = max(bf, pend.ready_ns, n.suspend_until)
             if best is None or t < best:
                 best = t
                 contenders = [(n, pend, t)]
