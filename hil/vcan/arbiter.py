@@ -4,8 +4,10 @@ Every frame of a bus goes through its arbiter. Nodes (python-can ``HilBus`` inst
 any process) connect to the arbiter's zenoh router as clients and publish their frames on
 their own ``tx`` key; the arbiter submits them to a :class:`~hil.vcan.wire_model.WireModel`,
 which arbitrates, accounts bit time and error counters, and the arbiter republishes the
-deliveries, batched, on the bus's single ``rx`` key. One publisher, one key: every node
-sees the same frames in the same order (keys and layouts in :mod:`hil.vcan.wire`).
+deliveries, batched: on the bus's ``rx`` key for nodes that take every frame, and on each
+other node's own key only the deliveries its filters pass (its "route", see
+:mod:`hil.vcan.wire`). One publisher in wire order: every node sees the frames it takes
+in the same order as every other node; recorders read the ``log`` key.
 
 Bus time, integer ns, comes from one of two clocks:
 
@@ -19,10 +21,12 @@ Bus time, integer ns, comes from one of two clocks:
     time it enters the wire (``TxAt``) and say when they have handled every delivery
     (``Idle``, with a promise of how far they will stay quiet). The arbiter runs in rounds:
     once every attached node is caught up it delivers up to ``quantum_ns`` of bus time,
-    never past the smallest promise, then waits again; a node that does not answer within
-    ``barrier_deadline_s`` is counted as a missed barrier and passed over. When nothing is
-    left to deliver up to the frame's end it publishes a ``TIME`` event. Same inputs, same
-    bits.
+    never past the smallest promise, then waits for the nodes it delivered to (a node it
+    sent nothing owes no answer; deliveries nobody takes are run through in the same
+    round); a node that does not answer within ``barrier_deadline_s`` is counted as a
+    missed barrier and passed over. When nothing is left to deliver up to the frame's end
+    it publishes a ``TIME`` event. Same inputs, same bits. The round runs on zenoh's thread
+    that brings the last answer (no hand-over to another thread on the way).
 
 Nodes attach and detach through zenoh liveliness tokens: a node process that dies (even by
 SIGKILL) loses its TCP link, zenoh withdraws its token, and the arbiter detaches it; its

@@ -31,13 +31,18 @@ Semantics, as close to SocketCAN as the model allows:
   queued, the bus tells the arbiter it is caught up (an ``Idle`` message); a device that
   also sends on the world's ticks opens the bus with ``lockstep_ticked=True`` and calls
   :meth:`HilBus.lockstep_ready` after each tick. The arbiter moves the wire on only when
-  every node is caught up, so runs are repeatable to the bit. A node that never calls
-  ``recv()`` holds the bus until the arbiter's barrier deadline.
+  every node it delivered to is caught up, so runs are repeatable to the bit. A node that
+  never calls ``recv()`` holds the bus until the arbiter's barrier deadline. Frames sent in
+  answer to a delivery (and a ticked node's frames before its ``lockstep_ready``) travel
+  with the ``Idle`` that follows them, in one message; their bus times are those of the
+  ``send()`` calls.
 * ``receive_own_messages=True``: the sender's echo arrives in wire order (``is_rx`` False),
   as with SocketCAN's ``CAN_RAW_RECV_OWN_MSGS``.
-* Filters (``can_filters`` / ``set_filters``, python-can's matching rules) are applied as
-  frames arrive, so a frame no filter passes never wakes the app (and, in lockstep, leaves
-  the node caught up). Error frames always pass, as SocketCAN's error mask would let them.
+* Filters (``can_filters`` / ``set_filters``, python-can's matching rules) are applied by
+  the arbiter, which sends the node only what they pass (a node with filters, or without
+  its own echo, reads its own stream), and again as frames arrive: a frame no filter
+  passes never reaches the process, and in lockstep the node owes no answer for it. Error
+  frames always pass, as SocketCAN's error mask would let them.
 * ``fileno()`` is the read end of a pipe that holds a byte exactly while received frames
   are queued, so ``select``, ``can.Notifier`` with an asyncio loop and ``loop.add_reader``
   all work.
