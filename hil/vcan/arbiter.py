@@ -667,12 +667,14 @@ class _Bus:
         return True
 
     def _forget_gone(self) -> None:
-        """Undeclare the own-stream publishers of nodes that have gone (scheduler only)."""
-        with self.lock:
-            live = {r.key for r in self.attached.values() if r.own}
-        for k in [k for k in self._node_pubs if k not in live]:
-            with contextlib.suppress(zenoh.ZError):
-                self._node_pubs.pop(k).undeclare()
+        """Undeclare the own-stream publishers of nodes that have gone (scheduler thread;
+        under the round lock, as lockstep rounds publish from zenoh's threads)."""
+        with self._step_lock:
+            with self.lock:
+                live = {r.key for r in self.attached.values() if r.own}
+            for k in [k for k in self._node_pubs if k not in live]:
+                with contextlib.suppress(zenoh.ZError):
+                    self._node_pubs.pop(k).undeclare()
 
     def _schedule_loop(self) -> None:
         """Realtime: deliver when the wall clock reaches each frame's end (no busy loop)."""
