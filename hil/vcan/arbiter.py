@@ -132,6 +132,7 @@ _IDLE_KIND = bytes((KIND_IDLE,))
 _SUBSCRIBE_KIND = bytes((KIND_SUBSCRIBE,))
 _BUNDLE_KIND = bytes((KIND_BUNDLE,))
 LOG_FLUSH_DELIVERIES = 4096  # lockstep: publish the log early if a frame brings this many
+LOG_PERIOD_NS = 20_000_000  # realtime: the log goes out at most this often (recorders only)
 _PR_SET_TIMERSLACK = 29  # linux/prctl.h
 
 
@@ -685,9 +686,11 @@ class _Bus:
         clock = self.clock
         period_ns = int(self.arbiter.config.stats_period_s * 1e9)
         next_stats = time.monotonic_ns() + period_ns
+        next_log = 0
         timed_out = False
         while not self._stop.is_set():
             self.wake.clear()
+            mono = time.monotonic_ns()
             with self.lock:
                 now = max(clock.wall_ns(), model.now_ns)
                 deliveries = model.advance(now)
@@ -695,7 +698,12 @@ class _Bus:
                 nxt = model.next_event_ns()
                 self.deadline_ns = nxt
                 plan = self._plan(events, deliveries) if deliveries or events else []
-                log_payloads = self._take_log() if self.log_items else []
+                # Recorders are not waited on: one log message per period, not per delivery.
+                log_payloads: list[bytes] = []
+                if self.log_items and mono >= next_log:
+                    log_payloads = self._take_log()
+                    next_log = mono + LOG_PERIOD_NS
+                log_pending = bool(self.log_items)
             if not self._publish(plan, log_payloads):
                 return
             mono = time.monotonic_ns()
@@ -704,6 +712,8 @@ class _Bus:
                 self._forget_gone()
                 next_stats = max(next_stats + period_ns, mono)
             timeout_ns = next_stats - mono
+            if log_pending:
+                timeout_ns = min(timeout_ns, max(0, next_log - mono))
             if nxt is not None:
                 timeout_ns = min(timeout_ns, nxt - clock.wall_ns())
                 if timed_out and not deliveries and not events:
