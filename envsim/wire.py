@@ -11,6 +11,14 @@ that builds a :class:`zenoh.Config`, and it enforces DESIGN.md's network rules:
 - ports are picked per run with :func:`free_tcp_port`;
 - every key is built by :func:`key`, so it lives under ``ants/<run>/``.
 
+Two settings for speed and safety, the same in every session of a run: zenoh's
+low-latency unicast transport (a message is written by the thread that sends it, not
+handed to a transmit thread: a lockstep frame is a chain of a dozen hops, each one
+wake-up shorter; it needs QoS off, and the bench uses no priorities), and congestion
+control BLOCK for every publication under ``ants/`` (zenoh's default drops under load,
+and on this transport sooner: a dropped tick, exposure or actuation stalls a lockstep
+frame until its deadline and makes two runs differ).
+
 :class:`ClockTick` is the lockstep clock message that the world process publishes at
 ``key(run, "clock")``; listeners (the CAN arbiter in lockstep mode, devices) take its
 ``sim_time_ns`` as "now". Simulated time is an integer count of nanoseconds. The world's
@@ -121,6 +129,9 @@ def zenoh_config(
             "multicast": {"enabled": False},
             "gossip": {"enabled": False},
         },
+        "transport": {"unicast": {"lowlatency": True, "qos": {"enabled": False}}},
+        "qos": {"publication": [{"key_exprs": [f"{ROOT}/**"],
+                                 "config": {"congestion_control": "block"}}]},
     }
     return zenoh.Config.from_json5(json.dumps(settings))
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import queue
 import select
 import uuid
 from collections.abc import Callable, Iterator
@@ -23,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import can
 import pytest
+import zenoh
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -506,6 +508,28 @@ def test_zenoh_config_is_explicit() -> None:
         zenoh_config(mode="router")
     with pytest.raises(NetworkRuleError):
         zenoh_config(mode="client")
+
+
+def test_nothing_under_ants_is_dropped() -> None:
+    # zenoh's default congestion control drops under load; every session of the bench
+    # turns it to BLOCK for the bench's keys, even for a publisher that asks for DROP.
+    port = free_tcp_port()
+    with zenoh.open(zenoh_config(listen=[f"tcp/127.0.0.1:{port}"], mode="router")) as r, \
+            zenoh.open(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"], mode="client")) as c:
+        got: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
+        sub = r.declare_subscriber("ants/qos/**", got.put)
+        pub = c.declare_publisher("ants/qos/x", congestion_control=zenoh.CongestionControl.DROP)
+        for _ in range(50):  # until the subscription has reached the client (a guard)
+            pub.put(b"x")
+            try:
+                sample = got.get(timeout=0.1)
+                break
+            except queue.Empty:
+                continue
+        else:
+            pytest.fail("no sample in 5 s")
+        assert sample.congestion_control == zenoh.CongestionControl.BLOCK
+        sub.undeclare()
 
 
 def test_keys_live_under_the_run() -> None:
