@@ -1,22 +1,36 @@
 """The thin process around a device's logic: its bus, its zenoh session, its loop.
 
 ``python -m devices KIND CONFIG.json`` with KIND one of ``clock``, ``actuator``,
-``sunsensor``. The config (written by the bench) gives the sail, the run and zenoh
-endpoint, the python-can bus arguments, the frame length and the device's parameters.
+``sunsensor``, ``led``, ``shutter``, ``stereo``. The config (written by the bench) gives
+the sail, the run and zenoh endpoint, the python-can bus arguments, the frame length and
+the device's parameters.
 
 Frames a device schedules for a later bus time carry it in ``Message.timestamp``; on the
 bench's bus (``interface="hil"``) that is the frame's transmit time, as SocketCAN's
 SO_TXTIME. After handling a tick the device promises the bus it will send nothing more
 before the next tick (``bus.lockstep_ready``), which lets the lockstep arbiter run ahead.
 Other buses have neither feature and send at once.
+
+Devices that act on the world other than by turning (their logic has ``take_effects``:
+the stereo rig, the LEDs, the shutters) handle the world's ticks in their main loop, in bus
+order: on the tick at t they first take every frame their lockstep bus delivers before t
+(``wait_bus_time``), then tick, publish their effects and an
+:class:`envsim.wire.EffectsDone` mark for t. The world renders frame k only after every
+such mark reached the frame's start, so a command sent at any bus time before it is
+always in the picture, whatever the processes' timing.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import queue
+import select
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -25,10 +39,18 @@ import can
 
 from devices.actuator import ActuatorDevice
 from devices.clock import ClockDevice
+from devices.led import LedDevice
 from devices.node import NS, DeviceNode, Out, SailClockModel
+from devices.shutter import ShutterDatasheet, ShutterDevice
+from devices.stereo import StereoDevice
 from devices.sunsensor import SunSensorDevice
 
-KINDS = ("clock", "actuator", "sunsensor")
+KINDS = ("clock", "actuator", "sunsensor", "led", "shutter", "stereo")
+# Devices that act on the world other than by turning; the sun sensor joins them when its
+# config says it receives flashes (its flash timing is an effect).
+EFFECT_KINDS = ("led", "shutter", "stereo")
+CATCH_UP_POLL_S = 0.0005  # a TIME event does not wake recv(): poll while catching up
+CATCH_UP_LIMIT_S = 10.0
 
 
 def make_device(kind: str, cfg: dict[str, Any]) -> DeviceNode:
@@ -45,6 +67,18 @@ def make_device(kind: str, cfg: dict[str, Any]) -> DeviceNode:
     if kind == "sunsensor":
         return SunSensorDevice(clock, latency_ns=round(float(params.get("latency_ms", 10.0))
                                                        * 1e6))
+    if kind == "led":
+        return LedDevice(clock, intensity_100_w_sr=tuple(params.get("intensity_w_sr",
+                                                                    [1.0] * 8)),
+                         failed_mask=int(params.get("failed_mask", 0)))
+    if kind == "stereo":
+        return StereoDevice(clock, board_length_m=float(params.get("board_length_m", 1.0)),
+                            latency_ns=round(float(params.get("latency_ms", 20.0)) * 1e6),
+                            exposure_s=float(params.get("exposure_us", 200.0)) * 1e-6,
+                            track_roi_px=int(params.get("track_roi_px", 0)))
+    if kind == "shutter":
+        sheet = {k: params[k] for k in ShutterDatasheet.__dataclass_fields__ if k in params}
+        return ShutterDevice(clock, datasheet=ShutterDatasheet(**sheet))
     raise ValueError(f"unknown device kind {kind!r}; expected one of {', '.join(KINDS)}")
 
 
@@ -52,7 +86,9 @@ class DeviceProcess:
     """Glue between one device's logic, its CAN bus and the world."""
 
     def __init__(self, kind: str, cfg: dict[str, Any], bus: can.BusABC,
-                 publish_actuation: Callable[[int, int, float], None] | None = None) -> None:
+                 publish_actuation: Callable[[int, int, float], None] | None = None,
+                 publish_effect: Callable[[bytes], None] | None = None,
+                 publish_done: Callable[[int], None] | None = None) -> None:
         self.kind = kind
         self.cfg = cfg
         self.bus = bus
@@ -60,6 +96,12 @@ class DeviceProcess:
         self.logic = make_device(kind, cfg)
         self.lock = threading.Lock()
         self.publish_actuation = publish_actuation
+        self.publish_effect = publish_effect
+        self.publish_done = publish_done
+        # Ticks handled in bus order in the main loop (see the module docstring).
+        self.synced = kind in EFFECT_KINDS or bool(cfg.get("flash_receiver", False))
+        self.pending: list[Any] = []  # effects the logic returned, not yet published
+        self.catch_up_timeouts = 0
         self.malformed = 0
         self._ready = getattr(bus, "lockstep_ready", None)
         # On a lockstep bench bus, a frame's timestamp is its start of frame in sim time;
@@ -88,6 +130,14 @@ class DeviceProcess:
             ds = self.logic.datasheet
             process_frame(np.full((32, 32), ds.bias_dn, dtype=np.uint16), 0, 0, ds,
                           exposure_s=1e-4)
+        if isinstance(self.logic, StereoDevice):
+            import numpy as np
+
+            from devices.stereo_optics import measure_target
+
+            sheet = self.logic.datasheet
+            measure_target(np.full((sheet.height_px, sheet.width_px), sheet.bias_dn,
+                                   dtype=np.uint16), 0, 0, sheet, None)
 
     def promise(self, until_ns: int) -> None:
         """Tell a lockstep bus we send nothing unprompted before ``until_ns``."""
@@ -102,6 +152,89 @@ class DeviceProcess:
             if isinstance(logic, ClockDevice | ActuatorDevice):
                 self.send(logic.on_tick(sim_ns, self.frame_ns))
             self.promise(sim_ns + self.frame_ns)
+
+    def catch_up(self, t_ns: int, limit_s: float = CATCH_UP_LIMIT_S) -> None:
+        """Take every frame a lockstep bus delivers before ``t_ns`` (other buses: none)."""
+        wait = getattr(self.bus, "wait_bus_time", None)
+        if not (self.lockstep and wait is not None and t_ns > 0):
+            return
+        give_up = time.monotonic() + limit_s
+        while not wait(t_ns, 0):
+            msg = self.bus.recv(timeout=CATCH_UP_POLL_S)
+            if msg is not None:
+                if not msg.is_error_frame:
+                    self.on_frame(msg)
+            elif time.monotonic() > give_up:
+                self.catch_up_timeouts += 1  # the bus never got there: counted, go on
+                break
+        while (msg := self.bus.recv(timeout=0)) is not None:
+            if not msg.is_error_frame:
+                self.on_frame(msg)
+
+    def _outs(self, result: Any) -> list[Out]:
+        """Frames of a logic call; effects it returned beside them are kept for the world."""
+        if not isinstance(result, tuple):
+            return list(result)
+        outs, effect = result
+        if isinstance(effect, list):
+            self.pending.extend(effect)
+        elif effect is not None:
+            self.pending.append(effect)
+        return list(outs)
+
+    def on_tick_synced(self, sim_ns: int) -> None:
+        """A world frame starts, for a device with effects: catch up, tick, publish."""
+        self.catch_up(sim_ns)
+        with self.lock:
+            self.last_tick_ns = max(self.last_tick_ns, sim_ns)
+            logic: Any = self.logic
+            if not isinstance(logic, SunSensorDevice):
+                self.send(self._outs(logic.on_tick(sim_ns, self.frame_ns)))
+            if callable(getattr(logic, "take_effects", None)):
+                self.pending.extend(logic.take_effects())
+            if self.publish_effect is not None:
+                for effect in self.pending:
+                    self.publish_effect(effect)
+            self.pending.clear()
+            if self.publish_done is not None:
+                self.publish_done(sim_ns)
+            # Image-driven devices promise once their images are in: the sun sensor after its
+            # sun image, the rig after the pair it asked for (it answers them on the bus).
+            waits_for_images = isinstance(logic, SunSensorDevice) or (
+                isinstance(logic, StereoDevice) and sim_ns in logic.exposed)
+            if not waits_for_images:
+                self.promise(sim_ns + self.frame_ns)
+
+    def on_stereo_image(self, img: Any) -> None:
+        """One rig camera's exposure arrives (camera A, then B, on one key)."""
+        with self.lock:
+            if isinstance(self.logic, StereoDevice):
+                self.send(self.logic.on_stereo_image(img.sim_time_ns, img.camera, img.image(),
+                                                     img.roi_x0, img.roi_y0, img.exposure_ns,
+                                                     img.frame_counter))
+            if img.camera == 1:
+                self.promise(img.sim_time_ns + self.frame_ns)
+
+    def on_flash_image(self, img: Any) -> None:
+        """A flash readout arrives (sun sensor in SUN_AND_FLASH mode)."""
+        with self.lock:
+            if isinstance(self.logic, SunSensorDevice):
+                self.send(self.logic.on_flash_image(img, self.last_tick_ns))
+
+    def on_shutter_rx(self, msg: Any) -> None:
+        """What the messenger's receive camera saw (frames, samples or slot bits)."""
+        with self.lock:
+            logic = self.logic
+            if not isinstance(logic, ShutterDevice):
+                return
+            kind = type(msg).__name__
+            if kind == "ShutterFrames":
+                outs = logic.on_rx_frames(msg.sim_time_ns, msg.images(), msg.frame_period_ps)
+            elif kind == "ShutterSamples":
+                outs = logic.on_rx_samples(msg.sim_time_ns, msg.samples(), msg.frame_period_ps)
+            else:
+                outs = logic.on_rx_bits(msg.sim_time_ns, msg.slots(), msg.slot_period_ps)
+            self.send(outs)
 
     def on_image(self, img: Any) -> None:
         """A sun-sensor exposure arrives (sun sensor)."""
@@ -122,18 +255,42 @@ class DeviceProcess:
                 outs, act = logic.on_frame(msg, sim_ns)
                 if act is not None and self.publish_actuation is not None:
                     self.publish_actuation(*act)
-            elif isinstance(logic, ClockDevice | SunSensorDevice):
-                outs = logic.on_frame(msg, sim_ns)
             else:
-                outs = []
+                outs = self._outs(logic.on_frame(msg, sim_ns))  # type: ignore[attr-defined]
             self.send(outs)
+
+
+def _wait_readable(bus: can.BusABC, wake_fd: int, timeout_s: float) -> None:
+    """Until the bus has a frame or the wake pipe a byte (or ``timeout_s``)."""
+    try:
+        fds = [bus.fileno(), wake_fd]
+    except NotImplementedError:  # e.g. python-can's virtual bus: poll it
+        fds, timeout_s = [wake_fd], min(timeout_s, 0.001)
+    select.select(fds, [], [], timeout_s)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m devices KIND CONFIG.json``: run one device until SIGTERM/SIGINT."""
     import zenoh
 
-    from envsim.wire import Actuation, ClockTick, SunSensorImage, clock_key, key, zenoh_config
+    from envsim.wire import (
+        Actuation,
+        ClockTick,
+        EffectsDone,
+        FlashImage,
+        FlashSensorConfig,
+        LedEmission,
+        ShutterBits,
+        ShutterFrames,
+        ShutterPattern,
+        ShutterSamples,
+        StereoImage,
+        SunSensorImage,
+        WireFormatError,
+        clock_key,
+        key,
+        zenoh_config,
+    )
 
     args = list(sys.argv[1:] if argv is None else argv)
     if len(args) != 2 or args[0] not in KINDS:
@@ -146,15 +303,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with zenoh.open(zenoh_config(connect=[cfg["endpoint"]], mode="client")) as session, \
             can.Bus(**cfg["bus"]) as bus:
-        # The world waits for it (lockstep): never dropped, and out at once.
+        # The world waits for these (lockstep): never dropped (zenoh's default drops under
+        # load), and out at once (express). Effects and their done mark go on one key: zenoh
+        # keeps one publisher's order.
         pub_act = session.declare_publisher(
             key(run, "act", sail, "actuator"), congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE, express=True)
+        pub_effect = session.declare_publisher(
+            key(run, "act", sail, kind), congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE, express=True)
 
         def publish_actuation(frame_ns: int, turning: int, step_deg: float) -> None:
             pub_act.put(Actuation(frame_ns, turning, step_deg).pack())
 
-        dev = DeviceProcess(kind, cfg, bus, publish_actuation)
+        def pack_effect(effect: Any) -> bytes:
+            if isinstance(effect, bytes):  # packed by the logic itself (the rig)
+                return effect
+            if kind == "led":
+                return LedEmission(*effect).pack()
+            if kind == "sunsensor":
+                return FlashSensorConfig(*effect).pack()
+            if effect.slots.size == 0:  # shutter: all closed from then on
+                return ShutterPattern.stop(effect.sim_time_ns, effect.shutters).pack()
+            return ShutterPattern.from_slots(effect.sim_time_ns, effect.slot_period_ps,
+                                             effect.slots, effect.coding, effect.transfer_id,
+                                             effect.seq).pack()
+
+        dev = DeviceProcess(kind, cfg, bus, publish_actuation,
+                            publish_effect=lambda e: pub_effect.put(pack_effect(e)),
+                            publish_done=lambda t: pub_effect.put(EffectsDone(t).pack()))
+        ticks: queue.SimpleQueue[int] = queue.SimpleQueue()
+        wake_r, wake_w = os.pipe()
+        os.set_blocking(wake_r, False)
 
         def on_clock(sample: Any) -> None:
             try:
@@ -162,33 +342,89 @@ def main(argv: Sequence[str] | None = None) -> int:
             except ValueError:
                 dev.malformed += 1
                 return
-            dev.on_tick(tick.sim_time_ns)
+            if dev.synced:  # handled by the main loop, in bus order
+                ticks.put(tick.sim_time_ns)
+                os.write(wake_w, b"\x01")
+            else:
+                dev.on_tick(tick.sim_time_ns)
 
-        def on_sense(sample: Any) -> None:
+        def on_sense(payload: bytes) -> None:
             try:
-                img = SunSensorImage.unpack(bytes(sample.payload))
+                if payload[:1] == bytes([FlashImage.KIND]):
+                    dev.on_flash_image(FlashImage.unpack(payload))
+                else:
+                    dev.on_image(SunSensorImage.unpack(payload))
+            except ValueError:
+                dev.malformed += 1
+
+        rx_kinds = {c.KIND: c for c in (ShutterFrames, ShutterSamples, ShutterBits)}
+
+        def on_shutter(payload: bytes) -> None:
+            cls = rx_kinds.get(payload[0]) if payload else None
+            try:
+                if cls is None:
+                    raise WireFormatError("not a shutter receive message")
+                msg = cls.unpack(payload)
             except ValueError:
                 dev.malformed += 1
                 return
-            dev.on_image(img)
+            dev.on_shutter_rx(msg)
+
+        def on_stereo(payload: bytes) -> None:
+            try:
+                img = StereoImage.unpack(payload)
+            except ValueError:
+                dev.malformed += 1
+                return
+            dev.on_stereo_image(img)
 
         # Handled on zenoh's receiving thread as they arrive (no hand-over to a Python
         # thread: in lockstep every tick waits for the devices' answers).
         subs = []
-        if kind in ("clock", "actuator"):
-            subs.append(session.declare_subscriber(
-                clock_key(run), zenoh.handlers.Callback(on_clock, indirect=False)))
+        def direct(cb: Callable[[Any], None]) -> Any:
+            return zenoh.handlers.Callback(cb, indirect=False)
+
+        def of_payload(cb: Callable[[bytes], None]) -> Any:
+            return direct(lambda sample: cb(bytes(sample.payload)))
+
+        if kind == "stereo":
+            subs.append(session.declare_subscriber(key(run, "sense", sail, "stereo"),
+                                                   of_payload(on_stereo)))
+        if kind == "shutter":
+            subs.append(session.declare_subscriber(key(run, "sense", sail, "shutter"),
+                                                   of_payload(on_shutter)))
+        if kind in ("clock", "actuator") or dev.synced:
+            subs.append(session.declare_subscriber(clock_key(run), direct(on_clock)))
         if kind == "sunsensor":
-            subs.append(session.declare_subscriber(
-                key(run, "sense", sail, "sunsensor"),
-                zenoh.handlers.Callback(on_sense, indirect=False)))
+            subs.append(session.declare_subscriber(key(run, "sense", sail, "sunsensor"),
+                                                   of_payload(on_sense)))
         dev.warm_up()  # load compiled kernels now, not in the first frame
         token = session.liveliness().declare_token(key(run, "proc", cfg["name"]))
         while not stop.is_set():
-            msg = bus.recv(timeout=0.2)
-            if msg is not None and not msg.is_error_frame:
-                dev.on_frame(msg)
+            if not dev.synced:
+                msg = bus.recv(timeout=0.2)
+                if msg is not None and not msg.is_error_frame:
+                    dev.on_frame(msg)
+                continue
+            msg = bus.recv(timeout=0)
+            if msg is not None:
+                if not msg.is_error_frame:
+                    dev.on_frame(msg)
+                continue
+            _wait_readable(bus, wake_r, 0.2)
+            with contextlib.suppress(BlockingIOError):
+                os.read(wake_r, 4096)
+            while True:
+                try:
+                    t = ticks.get_nowait()
+                except queue.Empty:
+                    break
+                dev.on_tick_synced(t)
         token.undeclare()
         for s in subs:
             s.undeclare()
+    # One line for the bench's summary: what this device refused, by kind.
+    print("STATS " + json.dumps({"malformed_payloads": dev.malformed,
+                                 "e2e_errors": dev.logic.e2e_errors,
+                                 "rejected": dev.logic.rejected}), flush=True)
     return 0

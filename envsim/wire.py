@@ -11,13 +11,10 @@ that builds a :class:`zenoh.Config`, and it enforces DESIGN.md's network rules:
 - ports are picked per run with :func:`free_tcp_port`;
 - every key is built by :func:`key`, so it lives under ``ants/<run>/``.
 
-Two settings for speed and safety, the same in every session of a run: zenoh's
-low-latency unicast transport (a message is written by the thread that sends it, not
-handed to a transmit thread: a lockstep frame is a chain of a dozen hops, each one
-wake-up shorter; it needs QoS off, and the bench uses no priorities), and congestion
-control BLOCK for every publication under ``ants/`` (zenoh's default drops under load,
-and on this transport sooner: a dropped tick, exposure or actuation stalls a lockstep
-frame until its deadline and makes two runs differ).
+One setting for safety, the same in every session of a run: congestion control BLOCK for
+every publication under ``ants/`` (zenoh's default drops under load: a dropped tick,
+exposure or actuation stalls a lockstep frame until its deadline and makes two runs
+differ). The default unicast transport, not the low-latency one (see :func:`zenoh_config`).
 
 :class:`ClockTick` is the lockstep clock message that the world process publishes at
 ``key(run, "clock")``; listeners (the CAN arbiter in lockstep mode, devices) take its
@@ -129,7 +126,11 @@ def zenoh_config(
             "multicast": {"enabled": False},
             "gossip": {"enabled": False},
         },
-        "transport": {"unicast": {"lowlatency": True, "qos": {"enabled": False}}},
+        # Not zenoh's low-latency transport: measured here, it lost 1–3 % of samples in
+        # bursts (20–64 kB, one publisher, BLOCK, reliable) and never fragments, so a
+        # stereo frame (600 kB) never arrived and lockstep stalled on it. The default
+        # transport lost none in the same test.
+        "transport": {"unicast": {"qos": {"enabled": False}}},
         "qos": {"publication": [{"key_exprs": [f"{ROOT}/**"],
                                  "config": {"congestion_control": "block"}}]},
     }
@@ -224,9 +225,32 @@ class ClockTick:
 from envsim.messages import (  # noqa: E402
     Actuation,
     BodyTruth,
+    EffectsDone,
     SunSensorImage,
     Truth,
     WorldStatus,
 )
 
-__all__ += ["Actuation", "BodyTruth", "SunSensorImage", "Truth", "WorldStatus"]
+__all__ += ["Actuation", "BodyTruth", "EffectsDone", "SunSensorImage", "Truth", "WorldStatus"]
+
+# The optical devices' messages (LEDs and flashes; the shutter bank's bulk link).
+from envsim.messages_optical import (  # noqa: E402
+    UNTIL_FURTHER_NOTICE,
+    FlashImage,
+    FlashSensorConfig,
+    LedEmission,
+)
+from envsim.messages_shutter import (  # noqa: E402
+    ShutterBits,
+    ShutterFrames,
+    ShutterPattern,
+    ShutterSamples,
+)
+
+__all__ += ["UNTIL_FURTHER_NOTICE", "FlashImage", "FlashSensorConfig", "LedEmission",
+            "ShutterBits", "ShutterFrames", "ShutterPattern", "ShutterSamples"]
+
+# The stereo camera rig's messages.
+from envsim.messages_stereo import StereoImage, StereoRigState  # noqa: E402
+
+__all__ += ["StereoImage", "StereoRigState"]

@@ -21,7 +21,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,8 +30,25 @@ import numpy as np
 
 from envsim import EnvsimError
 from envsim.attitude import Turning, cone_angle_rad, theta_rad
-from envsim.messages import Actuation, BodyTruth, SunSensorImage, Truth, WorldStatus
+from envsim.messages import (
+    Actuation,
+    BodyTruth,
+    EffectsDone,
+    SunSensorImage,
+    Truth,
+    WorldStatus,
+)
+from envsim.messages_optical import FlashImage, FlashSensorConfig, LedEmission
+from envsim.messages_stereo import StereoImage, StereoRigState
+from envsim.optical import Emitter, OpticalBody, flashes_seen, inertial_from_body, on_intervals
 from envsim.physics import drag_lift_components, light_accel, light_coefficients
+from envsim.render.flashes import (
+    FlashModeParams,
+    flash_background,
+    flash_image_message,
+    render_seen_flashes,
+)
+from envsim.render.stereo import Asteroid, Led, RigPose, SailMirror, StereoScene, render_rig
 from envsim.render.sunsensor import (
     SunSensorParams,
     render_sun_sensor,
@@ -58,11 +75,13 @@ class SailSpec:
 
 @dataclass(frozen=True)
 class BallSpec:
-    """An asteroid ball (gravity only)."""
+    """An asteroid ball (gravity only); seen by cameras as a sphere of ``radius_m``."""
 
     name: str
     r_au: float = 1.0
     phase_deg: float = 0.0
+    radius_m: float = 20.0
+    geometric_albedo: float = 0.15
 
 
 @dataclass(frozen=True)
@@ -81,6 +100,7 @@ class WorldConfig:
     deadline_ms: float = 5000.0
     run: str = "dev"
     endpoint: str = ""
+    flash_link: bool = False  # some sail carries LEDs: the sun sensors read flashes
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WorldConfig:
@@ -125,6 +145,19 @@ class World:
         self.turnings = [0] * len(cfg.sails)
         self.steps_deg = [0.0] * len(cfg.sails)
         self.frames = 0
+        # The optical channel: each sail's LED emissions (time order), each sun sensor's
+        # flash timing, its own noise stream (the sun frames' noise stays as it was), and
+        # the glare statistics of its flash frames, kept while the geometry holds.
+        n = len(cfg.sails)
+        self.led_emissions: list[list[LedEmission]] = [[] for _ in range(n)]
+        self.flash_cfg: list[FlashSensorConfig | None] = [None] * n
+        self.flash_rngs = [np.random.default_rng([cfg.seed, i, 1]) for i in range(n)]
+        self._flash_bg: dict[int, tuple[Any, Any]] = {}
+        self.flash_mode = FlashModeParams()
+        # The stereo rigs: each one's latest pose and request, its noise, its pair count.
+        self.rig_state: list[StereoRigState | None] = [None] * n
+        self.stereo_rngs = [np.random.default_rng([cfg.seed, i, 2]) for i in range(n)]
+        self.stereo_pairs = [0] * n
 
     @property
     def t_ns(self) -> int:
@@ -139,6 +172,11 @@ class World:
             render_sun_sensor(np.array([0.0, 0.0, 1.0]), IRRADIANCE_1AU_W_M2,
                               sun_angular_radius_rad(1.0), self.sun_params[0],
                               np.random.default_rng(0))
+        rigs = [i for i, s in enumerate(self.cfg.sails) if "stereo" in s.devices]
+        if rigs:  # the rig's kernels compile on first use (a minute with a cold cache)
+            scene = StereoScene.at_distance((1.0, 0.0, 0.0), 1.0, asteroid=Asteroid(
+                (0.0, 0.0, 1000.0), (20.0, 20.0, 20.0)))
+            render_rig(scene, RigPose(0.0, 1.0, 0.0, 0.0), np.random.default_rng(0))
 
     def sun_direction_sensor(self, i: int) -> np.ndarray:
         """Unit vector to the sun in sail i's body frame (= its sun sensor's frame).
@@ -171,6 +209,121 @@ class World:
             pixels=img.tobytes(),
         )
         return msg, truth
+
+    def apply_effect(self, sail: str, kind: str, payload: bytes) -> bool:
+        """A device's effect on the world (rig pose, LED emission…); False if malformed or
+        from no such sail or device."""
+        handler = EFFECT_DEVICES.get(kind)
+        if handler is None or sail not in self.names[:len(self.cfg.sails)]:
+            return False
+        try:
+            handler(self, self.names.index(sail), payload)
+        except ValueError:  # WireFormatError and range errors of the message
+            return False
+        return True
+
+    def add_emission(self, i: int, e: LedEmission) -> None:
+        """An LED emission of sail i (they come in time order)."""
+        self.led_emissions[i].append(e)
+
+    def set_flash_config(self, i: int, c: FlashSensorConfig) -> None:
+        """Sail i's sun sensor set its flash frames (mode, timing, threshold)."""
+        self.flash_cfg[i] = c
+
+    def _flash_background(self, i: int, c: FlashSensorConfig) -> Any:
+        key = (self.sim.state.attitude[i].tobytes(), c.exposure_ns, c.threshold_sigma,
+               round(self.irradiance_w_m2(i), 3))
+        cached = self._flash_bg.get(i)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        r_au = float(np.linalg.norm(self.sim.state.pos_m[i])) / self.sim.constants.au_m
+        bg = flash_background(self.sun_direction_sensor(i), self.irradiance_w_m2(i),
+                              sun_angular_radius_rad(r_au), self.sun_params[i],
+                              self.flash_mode, c.exposure_ns / NS_PER_S, c.threshold_sigma)
+        self._flash_bg[i] = (key, bg)
+        return bg
+
+    def sense_flashes(self, i: int, t0_ns: int, t1_ns: int) -> list[FlashImage]:
+        """Sail i's flash frames whose exposures start in [t0, t1): every other sail's
+        LEDs through the optical channel, rendered as its flash-mode readout.
+
+        The geometry is the present one (bodies move millimetres between sails' LEDs in a
+        frame); attitudes are those that held through the frame.
+        """
+        c = self.flash_cfg[i]
+        if c is None or c.mode != 2 or c.period_ns <= 0:
+            return []
+        st = self.sim.state
+        emitters = [Emitter(OpticalBody.from_arrays(st.pos_m[j], st.attitude[j]),
+                            self.led_emissions[j])
+                    for j in range(len(self.cfg.sails)) if j != i and self.led_emissions[j]]
+        receiver = OpticalBody.from_arrays(st.pos_m[i], st.attitude[i])
+        k0 = max(0, -(-(t0_ns - c.first_exposure_ns) // c.period_ns))
+        out = []
+        start = c.first_exposure_ns + k0 * c.period_ns
+        while start < t1_ns:
+            seen = flashes_seen(emitters, receiver, start, c.exposure_ns)
+            readout, _ = render_seen_flashes(seen, self._flash_background(i, c),
+                                             self.flash_rngs[i])
+            out.append(flash_image_message(readout, start))
+            start += c.period_ns
+        return out
+
+    def set_rig_state(self, i: int, state: StereoRigState) -> None:
+        """Sail i's stereo rig: its pose and what it asks for in the frame of its time."""
+        self.rig_state[i] = state
+
+    def stereo_scene(self, i: int) -> StereoScene:
+        """What sail i's rig sees, in its body frame: the sun, the first ball as a sphere,
+        the other sails' films and lit LEDs."""
+        st = self.sim.state
+        to_body = inertial_from_body(OpticalBody.from_arrays(st.pos_m[i], st.attitude[i])).T
+        n_sails = len(self.cfg.sails)
+        asteroid = None
+        if self.cfg.balls:
+            b = self.cfg.balls[0]
+            asteroid = Asteroid(tuple(to_body @ (st.pos_m[n_sails] - st.pos_m[i])),
+                                (b.radius_m,) * 3, geometric_albedo=b.geometric_albedo)
+        mirrors, leds = [], []
+        t = self.t_ns
+        for j in range(n_sails):
+            if j == i:
+                continue
+            rel = tuple(to_body @ (st.pos_m[j] - st.pos_m[i]))
+            m_j = inertial_from_body(OpticalBody.from_arrays(st.pos_m[j], st.attitude[j]))
+            mirrors.append(SailMirror(rel, tuple(to_body @ m_j[:, 2])))
+            lit = sum(sum(iv.intensity_w_sr) for iv in on_intervals(self.led_emissions[j], t,
+                                                                    t + 1))
+            if lit > 0.0:
+                leds.append(Led(rel, lit))
+        r_au = float(np.linalg.norm(st.pos_m[i])) / self.sim.constants.au_m
+        return StereoScene.at_distance(tuple(self.sun_direction_sensor(i)), r_au,
+                                       asteroid=asteroid, leds=tuple(leds),
+                                       mirrors=tuple(mirrors))
+
+    def sense_stereo(self, i: int) -> list[StereoImage]:
+        """Sail i's rig pair for this frame, if its rig asked for one (A, then B)."""
+        rs = self.rig_state[i]
+        if rs is None or not rs.capture or rs.sim_time_ns != self.t_ns:
+            return []
+        pose = RigPose(rs.board_angle_deg, rs.board_length_m, rs.pan_a_deg, rs.pan_b_deg)
+        windows = tuple(None if w[2] == 0 else w for w in (rs.window_a, rs.window_b))
+        pair = render_rig(self.stereo_scene(i), pose, self.stereo_rngs[i],
+                          windows=windows, exposure_s=rs.exposure_ns / NS_PER_S)  # type: ignore[arg-type]
+        self.stereo_pairs[i] += 1
+        out = []
+        for camera, (frame, _truth) in enumerate(pair):
+            img = np.ascontiguousarray(frame.image, dtype="<u2")
+            out.append(StereoImage(self.t_ns, camera, rs.exposure_ns, self.stereo_pairs[i],
+                                   frame.roi_x0, frame.roi_y0, img.shape[1], img.shape[0],
+                                   frame.saturated_px, img.tobytes()))
+        return out
+
+    def prune_emissions(self, before_ns: int) -> None:
+        """Forget emissions that ended before ``before_ns`` (keep the last one before it)."""
+        for es in self.led_emissions:
+            while len(es) > 1 and es[1].sim_time_ns <= before_ns:
+                es.pop(0)
 
     def actuate(self, i: int, turning: int, step_deg: float) -> None:
         """Record the turning sail i's actuator executes this frame (applied by step)."""
@@ -244,13 +397,25 @@ class _Snapshot:
     missed: int
 
 
+# Devices that act on the world other than by turning: kind → what the world does with one
+# of their effect messages (see envsim.messages.EffectsDone for the protocol).
+EFFECT_DEVICES: dict[str, Callable[[World, int, bytes], None]] = {
+    "led": lambda w, i, payload: w.add_emission(i, LedEmission.unpack(payload)),
+    "sunsensor": lambda w, i, payload: w.set_flash_config(i, FlashSensorConfig.unpack(payload)),
+    "stereo": lambda w, i, payload: w.set_rig_state(i, StereoRigState.unpack(payload)),
+}
+
+
 # -- process ---------------------------------------------------------------------------------
 class _Mailbox:
-    """Actuations arriving from the actuators' zenoh callbacks, keyed by frame time."""
+    """What the devices send the world, from zenoh callbacks: actuations keyed by frame
+    time, other effects in arrival order, and each effect device's done mark."""
 
     def __init__(self) -> None:
         self.cond = threading.Condition()
         self.by_frame: dict[int, dict[str, Actuation]] = {}
+        self.effects: list[tuple[str, str, bytes]] = []
+        self.done: dict[tuple[str, str], int] = {}
         self.malformed = 0
         self.started = False
 
@@ -258,6 +423,20 @@ class _Mailbox:
         with self.cond:
             self.by_frame.setdefault(a.sim_time_ns, {}).setdefault(sail, a)
             self.cond.notify_all()
+
+    def put_effect(self, sail: str, kind: str, payload: bytes) -> None:
+        with self.cond:
+            self.effects.append((sail, kind, payload))
+
+    def put_done(self, sail: str, kind: str, t_ns: int) -> None:
+        with self.cond:
+            self.done[(sail, kind)] = max(t_ns, self.done.get((sail, kind), -1))
+            self.cond.notify_all()
+
+    def take_effects(self) -> list[tuple[str, str, bytes]]:
+        with self.cond:
+            out, self.effects = self.effects, []
+        return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -308,9 +487,31 @@ def main(argv: Sequence[str] | None = None) -> int:
                 box.started = True
                 box.cond.notify_all()
 
+        effect_devices = [(s.name, k) for s in cfg.sails for k in s.devices
+                          if k in EFFECT_DEVICES and (k != "sunsensor" or cfg.flash_link)]
+        pub_stereo = {s.name: publisher(key(run, "sense", s.name, "stereo"), express=True)
+                      for s in cfg.sails if "stereo" in s.devices}
+        # Flash readouts go on the sun sensor's own key, before its sun image: one key, one
+        # order, so the device handles a frame's readouts before the frame's sun image.
+        flash_to = {s.name for s in cfg.sails if "sunsensor" in s.devices and cfg.flash_link}
+
+        def on_effect(sample: Any) -> None:
+            parts = str(sample.key_expr).split("/")
+            payload = bytes(sample.payload)
+            if payload[:1] == bytes([EffectsDone.KIND]):
+                try:
+                    box.put_done(parts[-2], parts[-1], EffectsDone.unpack(payload).sim_time_ns)
+                except ValueError:
+                    box.malformed += 1
+            else:
+                box.put_effect(parts[-2], parts[-1], payload)
+
         subs = [session.declare_subscriber(key(run, "act", "*", "actuator"),
                                            zenoh.handlers.Callback(on_act, indirect=False)),
                 session.declare_subscriber(key(run, "ctl", "start"), on_start)]
+        for kind in sorted({k for _, k in effect_devices}):
+            subs.append(session.declare_subscriber(
+                key(run, "act", "*", kind), zenoh.handlers.Callback(on_effect, indirect=False)))
         world.warm_up()
         token = session.liveliness().declare_token(key(run, "proc", "world"))
         with box.cond:
@@ -338,6 +539,33 @@ def main(argv: Sequence[str] | None = None) -> int:
                 break
             t = world.t_ns
             pub_clock.put(ClockTick(t).pack())
+            if effect_devices and cfg.time_mode == "lockstep":
+                # What the rig, the LEDs, the shutters did before t is in this frame's
+                # picture: wait for each one's done mark (their buses got to t).
+                deadline = time.monotonic() + cfg.deadline_ms / 1000.0
+                with box.cond:
+                    while not stop.is_set() and any(box.done.get(d, -1) < t
+                                                     for d in effect_devices):
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            missed += 1
+                            break
+                        box.cond.wait(left)
+            for sail, kind, payload in box.take_effects():
+                if not world.apply_effect(sail, kind, payload):
+                    box.malformed += 1
+            # Flash frames exposed during the frame that just ended (their LED commands are
+            # all in now), read out at this frame's start; before the sun image, in order.
+            if flash_to and t > 0:
+                for i, s in enumerate(cfg.sails):
+                    if s.name in flash_to:
+                        for flash in world.sense_flashes(i, t - cfg.frame_ns, t):
+                            pub_sense[s.name].put(flash.pack())
+                world.prune_emissions(t - cfg.frame_ns)
+            for i, s in enumerate(cfg.sails):
+                if s.name in pub_stereo:
+                    for simg in world.sense_stereo(i):
+                        pub_stereo[s.name].put(simg.pack())
             sun_truths = {}
             for i, s in enumerate(cfg.sails):
                 if s.name in pub_sense:
@@ -384,6 +612,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         token.undeclare()
         for sub in subs:
             sub.undeclare()
+    # One line for the bench's summary: what this process refused (malformed payloads).
+    print("STATS " + json.dumps({"malformed_payloads": box.malformed}), flush=True)
     return 0
 
 

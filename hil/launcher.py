@@ -19,6 +19,7 @@ Order of events:
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import csv
 import json
@@ -63,10 +64,12 @@ class Events:
     def __init__(self, path: Path) -> None:
         self._f = path.open("a", buffering=1)
         self._lock = threading.Lock()
+        self.counts: collections.Counter[str] = collections.Counter()
 
     def __call__(self, kind: str, **fields: Any) -> None:
         rec = {"event": kind, "wall_time": round(time.time(), 6), **fields}
         with self._lock:
+            self.counts[kind] += 1
             self._f.write(json.dumps(rec, sort_keys=True) + "\n")
             self._f.flush()
 
@@ -141,10 +144,12 @@ class Launcher:
                 return list(sail["fsw"]["command"])
         return None
 
-    def _start_arbiter(self, port: int, log_dir: Path) -> None:
+    def _start_arbiter(self, log_dir: Path) -> None:
+        # No --port: the arbiter picks a free one and picks again if another process binds
+        # it first (a port chosen here could be taken before the arbiter binds it).
         r = self.sc.data["run"]
         cmd = [sys.executable, "-m", "hil", "canbus", *[s["name"] for s in self.sc.sails],
-               "--port", str(port), "--run", self.run_id, "--mode", r["time_mode"],
+               "--run", self.run_id, "--mode", r["time_mode"],
                "--bitrate", str(self.sc.data["bus"]["bitrate"]),
                "--data-bitrate", str(self.sc.data["bus"]["data_bitrate"]),
                "--seed", str(r["seed"]), "--frame-ms", str(r["frame_ms"]),
@@ -218,6 +223,22 @@ def process_cpu_s(pid: int) -> float | None:
         except (OSError, ValueError, IndexError):
             continue  # a thread that ended meanwhile
     return total / 1e9
+
+
+def _process_stats(log: Path) -> dict[str, Any]:
+    """The counters a process printed as its last ``STATS {json}`` line (none if it died)."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return {}
+    for line in reversed(lines):
+        if line.startswith("STATS "):
+            try:
+                d = json.loads(line[6:])
+            except json.JSONDecodeError:
+                return {}
+            return d if isinstance(d, dict) else {}
+    return {}
 
 
 def _signal(pid: int, sig: int) -> None:
@@ -432,7 +453,7 @@ class Run(Launcher):
 
         from devices.icd import load_database
         from envsim.constants import get_constants
-        from envsim.wire import WorldStatus, free_tcp_port, key, new_run_id, zenoh_config
+        from envsim.wire import WorldStatus, key, new_run_id, zenoh_config
         from hil.vcan.wire import log_key, node_token_wildcard
 
         self.out.mkdir(parents=True, exist_ok=True)
@@ -459,7 +480,7 @@ class Run(Launcher):
         status_cond = threading.Condition()
         alive: set[str] = set()
         try:
-            self._start_arbiter(free_tcp_port(), log_dir)
+            self._start_arbiter(log_dir)
             self.events("arbiter_ready", endpoint=self.endpoint, run=self.run_id,
                         pid=self.arbiter.pid if self.arbiter else None)
             with zenoh.open(zenoh_config(connect=[self.endpoint], mode="client")) as session:
@@ -649,6 +670,8 @@ class Run(Launcher):
 
         stats_by_bus = self._bus_stats()
         final = self._final_bodies()
+        process_stats = {c.proc.name: _process_stats(self.out / "logs" / f"{c.proc.name}.log")
+                         for c in self.children}
         summary: dict[str, Any] = {
             "scenario": self.sc.source,
             "overrides": self.sc.overrides,
@@ -662,10 +685,14 @@ class Run(Launcher):
             "frames": st.frames if st else 0,
             "missed_deadlines": st.missed_deadlines if st else 0,
             "processes": [{"name": c.proc.name, "pid": c.popen.pid, "role": c.proc.role,
-                           "exit_code": c.exit_code} for c in self.children],
+                           "exit_code": c.exit_code, **process_stats[c.proc.name]}
+                          for c in self.children],
             # CPU each process used from the start of the run to its end (startup left out;
             # "arbiter" hosts the buses and the zenoh router, "launcher" records).
             "cpu_seconds": dict(self.cpu_seconds),
+            # refused by the processes, and by the bench's own recorder
+            "malformed_payloads": self.events.counts["malformed"] + sum(
+                int(v.get("malformed_payloads") or 0) for v in process_stats.values()),
             "buses": {name: {"frames": self.recorder.frames.get(name, 0),
                              **stats_by_bus.get(name, {})}
                       for name in self.recorder.sail_names},

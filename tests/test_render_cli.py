@@ -1,0 +1,96 @@
+"""``hil render``: a sensor image of a scenario, checked against independent geometry."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from hil.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMO = str(ROOT / "scenarios" / "demo.toml")
+
+
+def test_sun_sensor_image_puts_the_spot_where_tan_alpha_says(tmp_path: Path) -> None:
+    theta = -35.3
+    status = main(["render", DEMO, "--sail", "0", "--device", "sunsensor", "--at", "30",
+                   "--set", f"sail.0.theta_deg={theta}", "--out", str(tmp_path)])
+    assert status == 0
+    meta = json.loads((tmp_path / "slow-sunsensor-30s.json").read_text())
+    img = cv2.imread(str(tmp_path / meta["image"]), cv2.IMREAD_UNCHANGED)
+    assert img.dtype == np.uint16 and img.shape == (1296, 1296)  # 12-bit sensor: 16-bit PNG
+    assert meta["bit_depth"] == 12 and meta["sim_time_ns"] == 30_000_000_000
+    # Independent truth: the mask at h = 2 mm over 5.5 µm pixels, tan α = x / h, α = −θ.
+    x_expected = 647.5 + 2.0e-3 * math.tan(math.radians(-theta)) / 5.5e-6
+    assert meta["truth"]["sun"]["spot_x_px"] == pytest.approx(x_expected, abs=1e-3)
+    # The image itself: background-subtracted centroid of the bright spot.
+    bias = float(np.median(img))
+    sig = np.clip(img.astype(np.float64) - bias, 0.0, None)
+    sig[sig < 50.0] = 0.0
+    ys, xs = np.indices(sig.shape)
+    assert (sig * xs).sum() / sig.sum() == pytest.approx(x_expected, abs=0.05)
+    assert (sig * ys).sum() / sig.sum() == pytest.approx(647.5, abs=0.05)
+    assert (tmp_path / meta["preview"]).exists()
+
+
+@pytest.mark.parametrize(("args", "words"), [
+    (["--sail", "7", "--device", "sunsensor"], "0 … 1"),
+    (["--sail", "nobody", "--device", "sunsensor"], "no such sail"),
+    (["--sail", "0", "--device", "radar"], "no renderer"),
+])
+def test_bad_requests_exit_2_with_a_message(args: list[str], words: str, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["render", DEMO, *args, "--at", "1", "--out", str(tmp_path)]) == 2
+    assert words in capsys.readouterr().err
+
+
+OPTICAL = str(ROOT / "scenarios" / "optical-link.toml")
+
+
+@pytest.mark.parametrize("distance_km", [2.0, 4.0])  # nearer, the spot saturates
+def test_flash_frame_shows_the_leds_with_the_photon_budget_by_hand(distance_km: float,
+                                                                   tmp_path: Path) -> None:
+    phase = 3.83e-7 * distance_km  # the leader ahead along the orbit, on the boresight
+    assert main(["render", OPTICAL, "--sail", "follower", "--device", "flash", "--at", "1",
+                 "--set", f"sail.1.phase_deg={phase}", "--out", str(tmp_path)]) == 0
+    meta = json.loads((tmp_path / "follower-flash-1s.json").read_text())
+    img = cv2.imread(str(tmp_path / meta["image"]), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    # By hand: four 1 W/sr LEDs face the receiver; E = I/d²; a 1 mm lens, 0.8 band filter,
+    # QE 0.5, 3.6e-19 J photons, the exposure the sidecar states; 5 e⁻ per DN.
+    d_m = distance_km * 1000.0 * 0.999994  # the orbit's chord, not its arc: 6 ppm shorter
+    t = meta["truth"]["exposure_s"]
+    lens_m2 = math.pi * 0.5e-3**2
+    e_per_led = 1.0 / d_m**2 * t * lens_m2 * 0.8 * 0.5 / 3.6e-19
+    box = img[637:659, 637:659]
+    bias = float(img[100:300, 100:300].mean())  # dark level (a median of integers is biased)
+    assert (box - bias).sum() * 5.0 == pytest.approx(4 * e_per_led, rel=0.03)
+    _, xs = np.indices(box.shape)
+    w = np.clip(box - bias, 0.0, None)
+    w[w < 20.0] = 0.0
+    assert 637 + (w * xs).sum() / w.sum() == pytest.approx(647.5, abs=0.05)  # on the boresight
+
+
+def test_stereo_camera_sees_the_ball_at_the_size_its_distance_gives(tmp_path: Path) -> None:
+    scenario = str(ROOT / "scenarios" / "stereo-ranging.toml")
+    pan = math.degrees(math.atan(0.5 / 1000.0))  # camera A, 0.5 m off the centre line
+    assert main(["render", scenario, "--sail", "0", "--device", "stereo-a", "--at", "0",
+                 "--pose", "board_deg=90", "--pose", f"pan_a_deg={pan}",
+                 "--out", str(tmp_path)]) == 0
+    meta = json.loads((tmp_path / "sail0-stereo-a-0s.json").read_text())
+    img = cv2.imread(str(tmp_path / meta["image"]), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    assert img.shape == (480, 640)
+    # Independent truth: a 20 m sphere at 1 km (less the 0.5 m baseline offset) subtends
+    # a disk of radius f R / sqrt(Z² − R²) px, fully lit (the sun is behind the camera).
+    z_m, r_m, f_px = math.hypot(1000.0, 0.5), 20.0, 1663.0
+    radius_px = f_px * r_m / math.sqrt(z_m**2 - r_m**2)
+    dark = float(img[:100, :100].mean())
+    lit = img > dark + 0.5 * (float(np.percentile(img, 99.9)) - dark)
+    assert math.sqrt(lit.sum() / math.pi) == pytest.approx(radius_px, rel=0.03)
+    ys, xs = np.nonzero(lit)
+    assert xs.mean() == pytest.approx(319.5, abs=0.5) and ys.mean() == pytest.approx(239.5,
+                                                                                    abs=0.5)
