@@ -304,13 +304,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     with zenoh.open(zenoh_config(connect=[cfg["endpoint"]], mode="client")) as session, \
             can.Bus(**cfg["bus"]) as bus:
         # The world waits for these (lockstep): never dropped (zenoh's default drops under
-        # load). Effects and their done mark go on one key: zenoh keeps one publisher's order.
+        # load), and out at once (express). Effects and their done mark go on one key: zenoh
+        # keeps one publisher's order.
         pub_act = session.declare_publisher(
             key(run, "act", sail, "actuator"), congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE)
+            reliability=zenoh.Reliability.RELIABLE, express=True)
         pub_effect = session.declare_publisher(
             key(run, "act", sail, kind), congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE)
+            reliability=zenoh.Reliability.RELIABLE, express=True)
 
         def publish_actuation(frame_ns: int, turning: int, step_deg: float) -> None:
             pub_act.put(Actuation(frame_ns, turning, step_deg).pack())
@@ -347,8 +348,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 dev.on_tick(tick.sim_time_ns)
 
-        def on_sense(sample: Any) -> None:
-            payload = bytes(sample.payload)
+        def on_sense(payload: bytes) -> None:
             try:
                 if payload[:1] == bytes([FlashImage.KIND]):
                     dev.on_flash_image(FlashImage.unpack(payload))
@@ -359,8 +359,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         rx_kinds = {c.KIND: c for c in (ShutterFrames, ShutterSamples, ShutterBits)}
 
-        def on_shutter(sample: Any) -> None:
-            payload = bytes(sample.payload)
+        def on_shutter(payload: bytes) -> None:
             cls = rx_kinds.get(payload[0]) if payload else None
             try:
                 if cls is None:
@@ -371,25 +370,34 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return
             dev.on_shutter_rx(msg)
 
-        def on_stereo(sample: Any) -> None:
+        def on_stereo(payload: bytes) -> None:
             try:
-                img = StereoImage.unpack(bytes(sample.payload))
+                img = StereoImage.unpack(payload)
             except ValueError:
                 dev.malformed += 1
                 return
             dev.on_stereo_image(img)
 
+        # Handled on zenoh's receiving thread as they arrive (no hand-over to a Python
+        # thread: in lockstep every tick waits for the devices' answers).
         subs = []
+        def direct(cb: Callable[[Any], None]) -> Any:
+            return zenoh.handlers.Callback(cb, indirect=False)
+
+        def of_payload(cb: Callable[[bytes], None]) -> Any:
+            return direct(lambda sample: cb(bytes(sample.payload)))
+
         if kind == "stereo":
-            subs.append(session.declare_subscriber(key(run, "sense", sail, "stereo"), on_stereo))
+            subs.append(session.declare_subscriber(key(run, "sense", sail, "stereo"),
+                                                   of_payload(on_stereo)))
         if kind == "shutter":
             subs.append(session.declare_subscriber(key(run, "sense", sail, "shutter"),
-                                                   on_shutter))
+                                                   of_payload(on_shutter)))
         if kind in ("clock", "actuator") or dev.synced:
-            subs.append(session.declare_subscriber(clock_key(run), on_clock))
+            subs.append(session.declare_subscriber(clock_key(run), direct(on_clock)))
         if kind == "sunsensor":
             subs.append(session.declare_subscriber(key(run, "sense", sail, "sunsensor"),
-                                                   on_sense))
+                                                   of_payload(on_sense)))
         dev.warm_up()  # load compiled kernels now, not in the first frame
         token = session.liveliness().declare_token(key(run, "proc", cfg["name"]))
         while not stop.is_set():

@@ -11,6 +11,11 @@ that builds a :class:`zenoh.Config`, and it enforces DESIGN.md's network rules:
 - ports are picked per run with :func:`free_tcp_port`;
 - every key is built by :func:`key`, so it lives under ``ants/<run>/``.
 
+One setting for safety, the same in every session of a run: congestion control BLOCK for
+every publication under ``ants/`` (zenoh's default drops under load: a dropped tick,
+exposure or actuation stalls a lockstep frame until its deadline and makes two runs
+differ). The default unicast transport, not the low-latency one (see :func:`zenoh_config`).
+
 :class:`ClockTick` is the lockstep clock message that the world process publishes at
 ``key(run, "clock")``; listeners (the CAN arbiter in lockstep mode, devices) take its
 ``sim_time_ns`` as "now". Simulated time is an integer count of nanoseconds. The world's
@@ -121,6 +126,13 @@ def zenoh_config(
             "multicast": {"enabled": False},
             "gossip": {"enabled": False},
         },
+        # Not zenoh's low-latency transport: measured here, it lost 1–3 % of samples in
+        # bursts (20–64 kB, one publisher, BLOCK, reliable) and never fragments, so a
+        # stereo frame (600 kB) never arrived and lockstep stalled on it. The default
+        # transport lost none in the same test.
+        "transport": {"unicast": {"qos": {"enabled": False}}},
+        "qos": {"publication": [{"key_exprs": [f"{ROOT}/**"],
+                                 "config": {"congestion_control": "block"}}]},
     }
     return zenoh.Config.from_json5(json.dumps(settings))
 

@@ -57,6 +57,7 @@ from envsim.render.sunsensor import (
 from envsim.sim import NS_PER_S, Simulation
 
 IRRADIANCE_1AU_W_M2 = 1361.0
+STATUS_PERIOD_S = 0.1  # wall seconds between progress statuses
 
 
 @dataclass(frozen=True)
@@ -331,33 +332,45 @@ class World:
 
     def truth(self, sun_truths: dict[int, Any], missed: int = 0) -> Truth:
         """Every body's true state at the start of this frame, with the turning it gets."""
+        return self.truth_of(self.snapshot(sun_truths, missed))
+
+    def snapshot(self, sun_truths: dict[int, Any], missed: int = 0) -> _Snapshot:
+        """What :meth:`truth_of` needs, copied now (cheap), so the truth of this frame can
+        be built after the next has begun."""
         s = self.sim.state
-        coef = light_coefficients(s.normal_local, s.light_k_m_s2, s.reflectivity)
-        a_light = light_accel(s.pos_m, coef, self.sim.constants.au_m)
-        drag, lift = drag_lift_components(s.pos_m, a_light)
-        normals = s.normal_local
+        return _Snapshot(s.t_ns, s.pos_m.copy(), s.vel_m_s.copy(), s.normal_local.copy(),
+                         s.light_k_m_s2.copy(), s.reflectivity.copy(), list(self.turnings),
+                         dict(sun_truths), missed)
+
+    def truth_of(self, snap: _Snapshot) -> Truth:
+        """The :class:`Truth` of a :meth:`snapshot`."""
+        coef = light_coefficients(snap.normal_local, snap.light_k_m_s2, snap.reflectivity)
+        a_light = light_accel(snap.pos_m, coef, self.sim.constants.au_m)
+        drag, lift = drag_lift_components(snap.pos_m, a_light)
+        normals = snap.normal_local
         thetas = np.degrees(theta_rad(normals))
         cones = np.degrees(cone_angle_rad(normals))
+        # One conversion per array, not per element (same float values as float(x)).
+        pos, vel, nrm = snap.pos_m.tolist(), snap.vel_m_s.tolist(), normals.tolist()
+        thetas_l, cones_l, drag_l, lift_l = (thetas.tolist(), cones.tolist(), drag.tolist(),
+                                             lift.tolist())
+        au_m = self.sim.constants.au_m
+        turnings = snap.turnings
         bodies = []
         for i, name in enumerate(self.names):
-            st = sun_truths.get(i)
+            st = snap.sun_truths.get(i)
             visible = st is not None and bool(st.visible)
+            r = float(np.linalg.norm(snap.pos_m[i]))
             bodies.append(BodyTruth(
-                name=name,
-                pos_m=tuple(float(x) for x in s.pos_m[i]),  # type: ignore[arg-type]
-                vel_m_s=tuple(float(x) for x in s.vel_m_s[i]),  # type: ignore[arg-type]
-                normal_local=tuple(float(x) for x in normals[i]),  # type: ignore[arg-type]
-                theta_deg=float(thetas[i]),
-                cone_deg=float(cones[i]),
-                drag_m_s2=float(drag[i]),
-                lift_m_s2=float(lift[i]),
-                turning=self.turnings[i] if i < len(self.turnings) else 0,
-                sun_visible=visible,
-                sun_alpha_deg=math.degrees(st.alpha_rad) if st is not None and visible else 0.0,
-                sun_beta_deg=math.degrees(st.beta_rad) if st is not None and visible else 0.0,
-                irradiance_w_m2=self.irradiance_w_m2(i),
+                name, tuple(pos[i]), tuple(vel[i]), tuple(nrm[i]),
+                thetas_l[i], cones_l[i], drag_l[i], lift_l[i],
+                turnings[i] if i < len(turnings) else 0,
+                visible,
+                math.degrees(st.alpha_rad) if st is not None and visible else 0.0,
+                math.degrees(st.beta_rad) if st is not None and visible else 0.0,
+                IRRADIANCE_1AU_W_M2 * (au_m / r) ** 2,
             ))
-        return Truth(self.t_ns, tuple(bodies), missed)
+        return Truth(snap.t_ns, tuple(bodies), snap.missed)
 
     def step(self) -> None:
         """Apply this frame's turnings (the paper's one per second), then advance one frame."""
@@ -367,6 +380,21 @@ class World:
         self.sim.step(self.steps_per_frame)
         self.turnings = [0] * len(self.cfg.sails)
         self.frames += 1
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """The state a frame's truth is made of (see :meth:`World.snapshot`)."""
+
+    t_ns: int
+    pos_m: np.ndarray
+    vel_m_s: np.ndarray
+    normal_local: np.ndarray
+    light_k_m_s2: np.ndarray
+    reflectivity: np.ndarray
+    turnings: list[int]
+    sun_truths: dict[int, Any]
+    missed: int
 
 
 # Devices that act on the world other than by turning: kind → what the world does with one
@@ -427,20 +455,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     box = _Mailbox()
+    # The main thread and zenoh's thread (actuations) hand over every frame; CPython's
+    # default 5 ms switch interval would make each hand-over wait for the GIL.
+    sys.setswitchinterval(1e-4)
     with zenoh.open(zenoh_config(connect=[cfg.endpoint], mode="client")) as session:
         run = cfg.run
         # Nothing may be lost (zenoh's default congestion control drops under load, and a
         # lost tick or exposure stalls a lockstep frame until its deadline): BLOCK, and
-        # reliable. Truth and status are the recorder's telemetry.
-        def publisher(key_expr: str) -> Any:
+        # reliable. Ticks and exposures start every frame: out at once (express), not
+        # batched with what follows. Truth and status are for the recorder.
+        def publisher(key_expr: str, express: bool = False) -> Any:
             return session.declare_publisher(
                 key_expr, congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE)
+                reliability=zenoh.Reliability.RELIABLE, express=express)
 
-        pub_clock = publisher(clock_key(run))
+        pub_clock = publisher(clock_key(run), express=True)
         pub_truth = publisher(key(run, "truth"))
         pub_status = publisher(key(run, "world", "status"))
-        pub_sense = {s.name: publisher(key(run, "sense", s.name, "sunsensor"))
+        pub_sense = {s.name: publisher(key(run, "sense", s.name, "sunsensor"), express=True)
                      for s in cfg.sails if "sunsensor" in s.devices}
 
         def on_act(sample: Any) -> None:
@@ -457,7 +489,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         effect_devices = [(s.name, k) for s in cfg.sails for k in s.devices
                           if k in EFFECT_DEVICES and (k != "sunsensor" or cfg.flash_link)]
-        pub_stereo = {s.name: publisher(key(run, "sense", s.name, "stereo"))
+        pub_stereo = {s.name: publisher(key(run, "sense", s.name, "stereo"), express=True)
                       for s in cfg.sails if "stereo" in s.devices}
         # Flash readouts go on the sun sensor's own key, before its sun image: one key, one
         # order, so the device handles a frame's readouts before the frame's sun image.
@@ -474,10 +506,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 box.put_effect(parts[-2], parts[-1], payload)
 
-        subs = [session.declare_subscriber(key(run, "act", "*", "actuator"), on_act),
+        subs = [session.declare_subscriber(key(run, "act", "*", "actuator"),
+                                           zenoh.handlers.Callback(on_act, indirect=False)),
                 session.declare_subscriber(key(run, "ctl", "start"), on_start)]
         for kind in sorted({k for _, k in effect_devices}):
-            subs.append(session.declare_subscriber(key(run, "act", "*", kind), on_effect))
+            subs.append(session.declare_subscriber(
+                key(run, "act", "*", kind), zenoh.handlers.Callback(on_effect, indirect=False)))
         world.warm_up()
         token = session.liveliness().declare_token(key(run, "proc", "world"))
         with box.cond:
@@ -486,6 +520,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         actuated = [i for i, s in enumerate(cfg.sails) if "actuator" in s.devices]
         n_frames = -(-cfg.duration_ns // cfg.frame_ns)
         missed = 0
+
+        status_at = [0.0]  # wall time of the last progress status
+
+        def publish_record(snap: _Snapshot, t_ns: int, frames: int, missed_now: int) -> None:
+            pub_truth.put(world.truth_of(snap).pack())
+            # Progress for the launcher's bar (it redraws 5 times a second): 10 a second is
+            # plenty, and one message a frame fewer. The last status is always sent.
+            now = time.monotonic()
+            if now - status_at[0] >= STATUS_PERIOD_S:
+                status_at[0] = now
+                pub_status.put(WorldStatus(t_ns, frames, missed_now, False).pack())
+
+        record: tuple[_Snapshot, int, int, int] | None = None
         wall0 = time.monotonic()
         for k in range(n_frames):
             if stop.is_set():
@@ -525,6 +572,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     img, st = world.sense_sunsensor(i)
                     sun_truths[i] = st
                     pub_sense[s.name].put(img.pack())
+            if record is not None:
+                # The record of the frame before, made while this one runs (it is not on
+                # the way from one tick to the next).
+                publish_record(*record)
+                record = None
             if cfg.time_mode == "lockstep":
                 deadline = time.monotonic() + cfg.deadline_ms / 1000.0
                 with box.cond:
@@ -549,9 +601,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 a = acts.get(cfg.sails[i].name)
                 if a is not None:
                     world.actuate(i, a.turning, a.step_deg)
-            pub_truth.put(world.truth(sun_truths, missed).pack())
+            snap = world.snapshot(sun_truths, missed)
             world.step()
-            pub_status.put(WorldStatus(world.t_ns, world.frames, missed, False).pack())
+            record = (snap, world.t_ns, world.frames, missed)
+        if record is not None:
+            publish_record(*record)
         done = world.t_ns >= cfg.duration_ns
         pub_status.put(WorldStatus(world.t_ns, world.frames, missed, done,
                                    "finished" if done else "stopped").pack())

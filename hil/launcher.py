@@ -144,10 +144,12 @@ class Launcher:
                 return list(sail["fsw"]["command"])
         return None
 
-    def _start_arbiter(self, port: int, log_dir: Path) -> None:
+    def _start_arbiter(self, log_dir: Path) -> None:
+        # No --port: the arbiter picks a free one and picks again if another process binds
+        # it first (a port chosen here could be taken before the arbiter binds it).
         r = self.sc.data["run"]
         cmd = [sys.executable, "-m", "hil", "canbus", *[s["name"] for s in self.sc.sails],
-               "--port", str(port), "--run", self.run_id, "--mode", r["time_mode"],
+               "--run", self.run_id, "--mode", r["time_mode"],
                "--bitrate", str(self.sc.data["bus"]["bitrate"]),
                "--data-bitrate", str(self.sc.data["bus"]["data_bitrate"]),
                "--seed", str(r["seed"]), "--frame-ms", str(r["frame_ms"]),
@@ -201,6 +203,26 @@ class Launcher:
             except subprocess.TimeoutExpired:
                 _signal(self.arbiter.pid, signal.SIGKILL)
                 self.arbiter.wait()
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """CPU seconds a running process has used so far, all its threads (Linux; else None).
+
+    From ``/proc/<pid>/task/*/schedstat`` (nanoseconds), not the 10-ms ticks of
+    ``/proc/<pid>/stat``: a bench process uses a few ms a second.
+    """
+    total = 0
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    for t in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{t}/schedstat") as f:
+                total += int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue  # a thread that ended meanwhile
+    return total / 1e9
 
 
 def _process_stats(log: Path) -> dict[str, Any]:
@@ -322,6 +344,8 @@ class Run(Launcher):
         self.bus_stats: dict[str, dict[str, Any]] = {}
         self.pending_estimates: dict[int, list[tuple[str, dict[str, Any]]]] = {}
         self.bus_time_ns: dict[str, int] = {}
+        self._cpu_start: dict[str, float] = {}
+        self.cpu_seconds: dict[str, float] = {}  # per process, while the run ran
         self._drained = threading.Condition()
         self._match_lock = threading.Lock()  # truth and bus frames come on different threads
         self.finished = threading.Event()
@@ -429,8 +453,8 @@ class Run(Launcher):
 
         from devices.icd import load_database
         from envsim.constants import get_constants
-        from envsim.wire import WorldStatus, free_tcp_port, key, new_run_id, zenoh_config
-        from hil.vcan.wire import node_token_wildcard, rx_key
+        from envsim.wire import WorldStatus, key, new_run_id, zenoh_config
+        from hil.vcan.wire import log_key, node_token_wildcard
 
         self.out.mkdir(parents=True, exist_ok=True)
         cfg_dir, log_dir = self.out / "config", self.out / "logs"
@@ -456,7 +480,7 @@ class Run(Launcher):
         status_cond = threading.Condition()
         alive: set[str] = set()
         try:
-            self._start_arbiter(free_tcp_port(), log_dir)
+            self._start_arbiter(log_dir)
             self.events("arbiter_ready", endpoint=self.endpoint, run=self.run_id,
                         pid=self.arbiter.pid if self.arbiter else None)
             with zenoh.open(zenoh_config(connect=[self.endpoint], mode="client")) as session:
@@ -490,7 +514,7 @@ class Run(Launcher):
                 for sail in self.sc.sails:
                     ch = sail["name"]
                     subs.append(session.declare_subscriber(
-                        rx_key(self.run_id, ch), self._rx_handler(ch)))
+                        log_key(self.run_id, ch), self._rx_handler(ch)))
                     subs.append(session.liveliness().declare_subscriber(
                         node_token_wildcard(self.run_id, ch), on_token, history=True))
                 procs = processes(self.sc, self.run_id, self.endpoint)
@@ -501,6 +525,7 @@ class Run(Launcher):
                 session.put(key(self.run_id, "ctl", "start"), b"",
                             congestion_control=zenoh.CongestionControl.BLOCK)
                 self.run_wall_start = time.monotonic()
+                self._cpu_start = self._cpu_now()
                 self.events("run_start", sim_time_ns=0,
                             startup_s=round(self.run_wall_start - self.wall_start, 3))
                 while True:
@@ -526,6 +551,9 @@ class Run(Launcher):
                 if self.outcome == "finished" and self.sc.data["run"]["time_mode"] == "lockstep":
                     self._await_buses_drained(duration_ns)
                 self.wall_end = time.monotonic()
+                cpu = self._cpu_now()
+                self.cpu_seconds = {name: cpu[name] - t0 for name, t0 in self._cpu_start.items()
+                                    if name in cpu}
                 self._collect_bus_stats(session)
                 for s in subs:
                     s.undeclare()
@@ -593,6 +621,19 @@ class Run(Launcher):
                                    f"{sorted(missing) + sorted(fsw_channels - fsw_up)}")
                 cond.wait(0.1)
 
+    def _cpu_now(self) -> dict[str, float]:
+        """CPU seconds used so far by every process of the run, the launcher included."""
+        pids = {c.proc.name: c.popen.pid for c in self.children}
+        if self.arbiter is not None:
+            pids["arbiter"] = self.arbiter.pid
+        pids["launcher"] = os.getpid()
+        out = {}
+        for name, pid in pids.items():
+            s = process_cpu_s(pid)
+            if s is not None:
+                out[name] = s
+        return out
+
     def _dead_child(self) -> Child | None:
         for c in self.children:
             if c.exit_code is None and c.popen.poll() is not None:
@@ -646,6 +687,9 @@ class Run(Launcher):
             "processes": [{"name": c.proc.name, "pid": c.popen.pid, "role": c.proc.role,
                            "exit_code": c.exit_code, **process_stats[c.proc.name]}
                           for c in self.children],
+            # CPU each process used from the start of the run to its end (startup left out;
+            # "arbiter" hosts the buses and the zenoh router, "launcher" records).
+            "cpu_seconds": dict(self.cpu_seconds),
             # refused by the processes, and by the bench's own recorder
             "malformed_payloads": self.events.counts["malformed"] + sum(
                 int(v.get("malformed_payloads") or 0) for v in process_stats.values()),

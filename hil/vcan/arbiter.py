@@ -4,8 +4,10 @@ Every frame of a bus goes through its arbiter. Nodes (python-can ``HilBus`` inst
 any process) connect to the arbiter's zenoh router as clients and publish their frames on
 their own ``tx`` key; the arbiter submits them to a :class:`~hil.vcan.wire_model.WireModel`,
 which arbitrates, accounts bit time and error counters, and the arbiter republishes the
-deliveries, batched, on the bus's single ``rx`` key. One publisher, one key: every node
-sees the same frames in the same order (keys and layouts in :mod:`hil.vcan.wire`).
+deliveries, batched: on the bus's ``rx`` key for nodes that take every frame, and on each
+other node's own key only the deliveries its filters pass (its "route", see
+:mod:`hil.vcan.wire`). One publisher in wire order: every node sees the frames it takes
+in the same order as every other node; recorders read the ``log`` key.
 
 Bus time, integer ns, comes from one of two clocks:
 
@@ -19,10 +21,12 @@ Bus time, integer ns, comes from one of two clocks:
     time it enters the wire (``TxAt``) and say when they have handled every delivery
     (``Idle``, with a promise of how far they will stay quiet). The arbiter runs in rounds:
     once every attached node is caught up it delivers up to ``quantum_ns`` of bus time,
-    never past the smallest promise, then waits again; a node that does not answer within
-    ``barrier_deadline_s`` is counted as a missed barrier and passed over. When nothing is
-    left to deliver up to the frame's end it publishes a ``TIME`` event. Same inputs, same
-    bits.
+    never past the smallest promise, then waits for the nodes it delivered to (a node it
+    sent nothing owes no answer; deliveries nobody takes are run through in the same
+    round); a node that does not answer within ``barrier_deadline_s`` is counted as a
+    missed barrier and passed over. When nothing is left to deliver up to the frame's end
+    it publishes a ``TIME`` event. Same inputs, same bits. The round runs on zenoh's thread
+    that brings the last answer (no hand-over to another thread on the way).
 
 Nodes attach and detach through zenoh liveliness tokens: a node process that dies (even by
 SIGKILL) loses its TCP link, zenoh withdraws its token, and the arbiter detaches it; its
@@ -59,7 +63,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal, TextIO
 
@@ -79,27 +83,37 @@ from hil import ConfigError, WireFormatError
 from hil.vcan import bits
 from hil.vcan.wire import (
     KIND_BARRIER,
+    KIND_BUNDLE,
     KIND_IDLE,
+    KIND_SUBSCRIBE,
     KIND_TX_AT,
     NEVER_NS,
+    ROUTE_OWN,
     Barrier,
     BusEvent,
+    CanFilter,
     EventKind,
     Idle,
     Mode,
+    Subscribe,
     TxBatch,
     arbiter_token_key,
     fault_key,
+    filters_match,
+    iter_bundle,
+    log_key,
+    node_rx_key,
     node_token_wildcard,
     pack_rx_batch,
     pack_stats,
+    parse_node_token,
     rx_key,
     stats_key,
     tx_wildcard,
     unpack_fault_rule,
     unpack_tx_at,
 )
-from hil.vcan.wire_model import Frame, SubmitStatus, WireModel
+from hil.vcan.wire_model import Delivery, Frame, SubmitStatus, WireModel
 
 __all__ = ["Arbiter", "ArbiterConfig", "main"]
 
@@ -115,6 +129,10 @@ _PORT_ATTEMPTS = 8
 _BARRIER_KIND = bytes((KIND_BARRIER,))
 _TX_AT_KIND = bytes((KIND_TX_AT,))
 _IDLE_KIND = bytes((KIND_IDLE,))
+_SUBSCRIBE_KIND = bytes((KIND_SUBSCRIBE,))
+_BUNDLE_KIND = bytes((KIND_BUNDLE,))
+LOG_FLUSH_DELIVERIES = 4096  # lockstep: publish the log early if a frame brings this many
+LOG_PERIOD_NS = 20_000_000  # realtime: the log goes out at most this often (recorders only)
 _PR_SET_TIMERSLACK = 29  # linux/prctl.h
 
 
@@ -217,6 +235,44 @@ class _NodeCounters:
     rejected: Counter[str] = field(default_factory=Counter)
 
 
+@dataclass(slots=True)
+class _Route:
+    """Where an attached node reads, and what it takes (see :mod:`hil.vcan.wire`, Routes).
+
+    Until an ``own`` node's first ``Subscribe`` the arbiter sends it every delivery, its
+    echo included: more than it keeps, never less.
+    """
+
+    session_id: str
+    own: bool  # its own stream (else the bus's rx stream, every delivery)
+    key: str  # its own stream's key (events addressed to it go there when own)
+    filters: tuple[CanFilter, ...] | None = None
+    receive_own: bool = True
+    want_time: bool = False
+    last_seq: int = -1  # seq of the last delivery it was sent: lockstep, it owes an Idle
+    _takes: dict[tuple[int, bool], bool] = field(default_factory=dict)
+
+    def takes(self, d: Delivery, name: str) -> bool:
+        """Whether the node keeps delivery ``d`` (HilBus applies the same rules)."""
+        if d.to is not None:
+            return d.to == name
+        if d.sender == name and not self.receive_own:
+            return False
+        f = d.frame
+        if f.is_error_frame or self.filters is None:
+            return True
+        k = (f.arbitration_id, f.is_extended)
+        hit = self._takes.get(k)
+        if hit is None:
+            hit = self._takes[k] = filters_match(self.filters, *k)
+        return hit
+
+    def subscribe(self, sub: Subscribe) -> None:
+        self.filters, self.receive_own = sub.filters, sub.receive_own
+        self.want_time = self.want_time or sub.want_time
+        self._takes.clear()
+
+
 class _Bus:
     """One channel: its wire model, its tx thread and its scheduler thread."""
 
@@ -234,9 +290,11 @@ class _Bus:
         )
         self.lock = threading.Lock()  # guards the model and everything below
         self.wake = threading.Event()
-        self.events: list[BusEvent] = []
+        # Events to publish, each with its destination: a node's own key, or None for the
+        # bus's rx stream. Every event also goes to the log.
+        self.events: list[tuple[str | None, BusEvent]] = []
         self.node_ids: dict[str, int] = {}  # every name ever attached → its id (never reused)
-        self.attached: dict[str, str] = {}  # attached name → session id of its process
+        self.attached: dict[str, _Route] = {}  # attached name → its process and route
         self.counters: dict[str, _NodeCounters] = {}
         self.malformed_payloads = 0
         self.deliveries_published = 0
@@ -248,7 +306,9 @@ class _Bus:
         self.deadline_ns: int | None = None  # bus time the scheduler sleeps until (realtime)
         # Lockstep: per attached node, (next seq it has handled, its promise in bus time).
         self.idle: dict[str, tuple[int, int]] = {}
-        self.next_seq = 0  # seq of the next delivery to be published
+        self.last_time_ns = -1  # lockstep: the last TIME event's bus time
+        self.log_items: list[BusEvent | list[Delivery]] = []  # lockstep: not yet published
+        self.log_deliveries = 0
         self.missed_barriers = 0
         self.rounds = 0
         self.round_wait_s = 0.0  # wall time spent waiting for nodes to catch up
@@ -258,22 +318,42 @@ class _Bus:
         self._threads: list[threading.Thread] = []
         self._stop = arbiter.stopping
         self._entities: list[Any] = []
+        self._session: zenoh.Session | None = None
+        self._node_pubs: dict[str, Any] = {}  # own-route keys → publishers (publisher only)
+        # Lockstep: one round at a time, whichever thread runs it (see _step).
+        self._step_lock = threading.Lock()
+        self._waiting_since: float | None = None  # wall time the last round went out
+        self._stats_period_ns = int(cfg.stats_period_s * 1e9)
+        self._next_stats = time.monotonic_ns() + self._stats_period_ns
 
     # -- setup / teardown -------------------------------------------------------------------
 
     def declare(self, session: zenoh.Session) -> None:
         """Declare this bus's zenoh entities (publisher first, so no event is lost)."""
-        self.pub = session.declare_publisher(
-            rx_key(self.run, self.channel),
+        self._session = session
+        self.pub = self._declare_pub(rx_key(self.run, self.channel))
+        # The record for tools is not waited on: let zenoh batch it with what follows.
+        self.log_pub = session.declare_publisher(
+            log_key(self.run, self.channel),
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
-            express=True,  # send at once, not batched with what follows: latency first
         )
-        # A Rust-side channel drained by our tx thread: with a Python callback, zenoh's
-        # routing threads (this process is the router) would wait for the GIL.
-        self.tx_sub = session.declare_subscriber(
-            tx_wildcard(self.run, self.channel), zenoh.handlers.FifoChannel(TX_QUEUE_SAMPLES)
-        )
+        self.tx_sub: Any
+        if self.clock.mode is Mode.LOCKSTEP:
+            # Lockstep waits on every answer: take it on zenoh's thread and run the round
+            # there (a thread in between costs a wake-up per round).
+            self.tx_sub = session.declare_subscriber(
+                tx_wildcard(self.run, self.channel),
+                zenoh.handlers.Callback(self._on_tx, indirect=False),
+            )
+        else:
+            # Realtime: a Rust-side channel drained in batches by our tx thread, so a busy
+            # bus costs one lock per batch and zenoh's routing threads (this process is
+            # the router) never wait for the GIL.
+            self.tx_sub = session.declare_subscriber(
+                tx_wildcard(self.run, self.channel),
+                zenoh.handlers.FifoChannel(TX_QUEUE_SAMPLES),
+            )
         liveliness = session.liveliness()
         self.node_sub = liveliness.declare_subscriber(
             node_token_wildcard(self.run, self.channel),
@@ -290,11 +370,23 @@ class _Bus:
         )
         self.token = liveliness.declare_token(arbiter_token_key(self.run, self.channel))
         self._entities = [self.token, self.stats_queryable, self.fault_sub, self.node_sub,
-                          self.tx_sub, self.pub]
+                          self.tx_sub, self.pub, self.log_pub]
+
+    def _declare_pub(self, key_expr: str) -> Any:
+        assert self._session is not None
+        return self._session.declare_publisher(
+            key_expr,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            express=True,  # send at once, not batched with what follows: latency first
+        )
 
     def start(self) -> None:
-        """Start the tx and scheduler threads."""
-        for target, name in ((self._tx_loop, "tx"), (self._schedule_loop, "sched")):
+        """Start the tx (realtime) and scheduler threads."""
+        loops = [(self._schedule_loop, "sched")]
+        if self.clock.mode is Mode.REALTIME:
+            loops.insert(0, (self._tx_loop, "tx"))
+        for target, name in loops:
             t = threading.Thread(target=target, name=f"arbiter-{self.channel}-{name}",
                                  daemon=True)
             t.start()
@@ -306,49 +398,56 @@ class _Bus:
         for t in self._threads:
             if t.name.endswith("sched"):
                 t.join(timeout=5)  # before its publisher goes away
-        for ent in self._entities:
+        for ent in [*self._entities, *self._node_pubs.values()]:
             with contextlib.suppress(zenoh.ZError):
                 ent.undeclare()  # the tx subscriber's undeclare ends the tx thread's recv()
+        self._node_pubs.clear()
         for t in self._threads:
             t.join(timeout=5)
 
     # -- node attach / detach ---------------------------------------------------------------
 
     def _on_token(self, sample: zenoh.Sample) -> None:
-        parts = str(sample.key_expr).split("/")
-        name, session_id = parts[-2], parts[-1]
+        try:
+            name, session_id, route = parse_node_token(str(sample.key_expr))
+        except ValueError:
+            return
+        own = route == ROUTE_OWN
+        own_key = node_rx_key(self.run, self.channel, name, session_id)
         put = sample.kind == zenoh.SampleKind.PUT
         with self.lock:
             now = self.model.now_ns
-            owner = self.attached.get(name)
+            r = self.attached.get(name)
+            owner = r.session_id if r is not None else None
             if put:
                 if owner == session_id:
                     return  # the same token reported twice
                 if owner is not None:
                     self.refused += 1
-                    self.events.append(BusEvent(EventKind.REFUSED, 0, name, now,
-                                                detail=session_id))
+                    self.events.append((own_key if own else None, BusEvent(
+                        EventKind.REFUSED, 0, name, now, detail=session_id)))
                     log.warning("%s: refused a second node named %r", self.channel, name)
                 else:
                     self.model.attach(name)
-                    self.attached[name] = session_id
+                    self.attached[name] = _Route(session_id, own, own_key)
                     node_id = self.node_ids.get(name)
                     if node_id is None:
                         node_id = self.node_ids[name] = self._next_id
                         self._next_id += 1
                     self.counters.setdefault(name, _NodeCounters())
                     cfg = self.arbiter.config
-                    self.events.append(BusEvent(
+                    self.events.append((own_key if own else None, BusEvent(
                         EventKind.ATTACHED, node_id, name, now, cfg.bitrate_bps,
-                        cfg.data_bitrate_bps or 0, self.clock.mode, session_id))
+                        cfg.data_bitrate_bps or 0, self.clock.mode, session_id)))
             elif owner == session_id:
                 self.model.detach(name)
                 del self.attached[name]
                 self.idle.pop(name, None)
-                self.events.append(BusEvent(EventKind.DETACHED, self.node_ids[name], name, now))
+                self.events.append((None, BusEvent(EventKind.DETACHED, self.node_ids[name],
+                                                   name, now)))
             else:
                 return  # a refused duplicate went away
-        self.wake.set()
+        self._kick()
 
     def _on_fault(self, sample: zenoh.Sample) -> None:
         try:
@@ -361,15 +460,13 @@ class _Bus:
         with self.lock:
             self.model.add_fault(rule)
             self.fault_rules += 1
-        self.wake.set()  # a rule may change when the wire's next event is
+        self._kick()  # a rule may change when the wire's next event is
 
     # -- transmissions ----------------------------------------------------------------------
 
     def _tx_loop(self) -> None:
+        """Realtime: drain the tx channel in batches (one lock per batch, not per frame)."""
         handler = self.tx_sub.handler
-        model = self.model
-        ok = SubmitStatus.OK
-        realtime = self.clock.mode is Mode.REALTIME
         while True:
             try:
                 samples = [handler.recv()]
@@ -380,89 +477,205 @@ class _Bus:
                     samples.append(s)
             except zenoh.ZError:
                 return  # subscriber undeclared: shutting down
-            decoded: list[tuple[str, Any]] = []
-            for s in samples:
-                node = str(s.key_expr).rpartition("/")[2]
-                payload = s.payload.to_bytes()
-                try:
-                    head = payload[:1]
-                    if head == _TX_AT_KIND:
-                        decoded.append((node, unpack_tx_at(payload)))
-                    elif head == _IDLE_KIND:
-                        decoded.append((node, Idle.unpack(payload)))
-                    elif head == _BARRIER_KIND:
-                        decoded.append((node, Barrier.unpack(payload)))
-                    else:
-                        decoded.append((node, TxBatch.unpack(payload).frames))
-                except WireFormatError as exc:
-                    with self.lock:
-                        self.malformed_payloads += 1
-                        self.counters.setdefault(node, _NodeCounters()).rejected[
-                            "malformed_payload"] += 1
-                    log.debug("%s: malformed tx payload from %r: %s", self.channel, node, exc)
-            if not decoded:
-                continue
-            with self.lock:
-                t = self.clock.wall_ns() if realtime else model.now_ns
-                for node, item in decoded:
-                    if isinstance(item, Barrier):
-                        self.events.append(BusEvent(EventKind.BARRIER, self.node_ids.get(node, 0),
-                                                    node, t, detail=str(item.token)))
-                        continue
-                    if isinstance(item, Idle):
-                        if node in self.attached:
-                            self.idle[node] = (item.next_seq, item.promise_ns)
-                            self.last_idle_node = node
-                            if _TRACE and self.published_at:
-                                _TRACE.append((node, item.next_seq,
-                                               time.monotonic() - self.published_at))
-                        continue
-                    c = self.counters.get(node)
-                    if c is None:
-                        c = self.counters[node] = _NodeCounters()
-                    if isinstance(item, tuple) and len(item) == 2 and isinstance(item[1], Frame):
-                        at, frame = item
-                        frames: tuple[Frame, ...] = (frame,)
-                        t_sub = max(at, model.now_ns)
-                    else:
-                        frames, t_sub = item, t
-                    for f in frames:
-                        status = model.submit(node, f, t_sub)
-                        if status is ok:
-                            c.submitted += 1
-                        else:
-                            c.rejected[status.value] += 1
-                # Wake the scheduler only if it must act sooner than it planned: events to
-                # publish, or (realtime) a wire event before its deadline. On a busy bus a
-                # new frame only joins the queue, and the wake would be wasted.
-                due = bool(self.events) or not realtime
-                if realtime and not due:
-                    nxt = model.next_event_ns()
-                    deadline = self.deadline_ns
-                    due = nxt is not None and (deadline is None or nxt < deadline)
-            if due:
+            if self._take(samples):
                 self.wake.set()
+
+    def _on_tx(self, sample: zenoh.Sample) -> None:
+        """Lockstep: take a node's message on zenoh's thread and, if the wire may move,
+        run the round at once (no hand-over to another thread on the way)."""
+        self._take((sample,))
+        self._step()
+
+    def _take(self, samples: Iterable[zenoh.Sample]) -> bool:
+        """Decode and apply nodes' tx messages; True if the scheduler should act now."""
+        model = self.model
+        ok = SubmitStatus.OK
+        realtime = self.clock.mode is Mode.REALTIME
+        decoded: list[tuple[str, Any]] = []
+
+        def decode(node: str, payload: bytes) -> None:
+            head = payload[:1]
+            if head == _TX_AT_KIND:
+                decoded.append((node, unpack_tx_at(payload)))
+            elif head == _IDLE_KIND:
+                decoded.append((node, Idle.unpack(payload)))
+            elif head == _BARRIER_KIND:
+                decoded.append((node, Barrier.unpack(payload)))
+            elif head == _SUBSCRIBE_KIND:
+                decoded.append((node, Subscribe.unpack(payload)))
+            else:
+                decoded.append((node, TxBatch.unpack(payload).frames))
+
+        for s in samples:
+            node = str(s.key_expr).rpartition("/")[2]
+            payload = s.payload.to_bytes()
+            try:
+                if payload[:1] == _BUNDLE_KIND:
+                    for part in iter_bundle(payload):
+                        if part[:1] == _BUNDLE_KIND:
+                            raise WireFormatError("a bundle inside a bundle")
+                        decode(node, part)
+                else:
+                    decode(node, payload)
+            except WireFormatError as exc:
+                with self.lock:
+                    self.malformed_payloads += 1
+                    self.counters.setdefault(node, _NodeCounters()).rejected[
+                        "malformed_payload"] += 1
+                log.debug("%s: malformed tx payload from %r: %s", self.channel, node, exc)
+        if not decoded:
+            return False
+        with self.lock:
+            t = self.clock.wall_ns() if realtime else model.now_ns
+            for node, item in decoded:
+                if isinstance(item, Barrier):
+                    r = self.attached.get(node)
+                    self.events.append((r.key if r is not None and r.own else None, BusEvent(
+                        EventKind.BARRIER, self.node_ids.get(node, 0), node, t,
+                        detail=str(item.token))))
+                    continue
+                if isinstance(item, Subscribe):
+                    r = self.attached.get(node)
+                    if r is not None and r.own:
+                        had_time = r.want_time
+                        r.subscribe(item)
+                        if r.want_time and not had_time and self.last_time_ns >= 0:
+                            # It asks now: tell it where the bus is (its stream is in
+                            # order, so every earlier delivery is already on its way).
+                            self.events.append((r.key, BusEvent(
+                                EventKind.TIME, 0, "", self.last_time_ns,
+                                mode=Mode.LOCKSTEP)))
+                    continue
+                if isinstance(item, Idle):
+                    if node in self.attached:
+                        self.idle[node] = (item.next_seq, item.promise_ns)
+                        self.last_idle_node = node
+                        if _TRACE and self.published_at:
+                            _TRACE.append((node, item.next_seq,
+                                           time.monotonic() - self.published_at))
+                    continue
+                c = self.counters.get(node)
+                if c is None:
+                    c = self.counters[node] = _NodeCounters()
+                if isinstance(item, tuple) and len(item) == 2 and isinstance(item[1], Frame):
+                    at, frame = item
+                    frames: tuple[Frame, ...] = (frame,)
+                    t_sub = max(at, model.now_ns)
+                else:
+                    frames, t_sub = item, t
+                for f in frames:
+                    status = model.submit(node, f, t_sub)
+                    if status is ok:
+                        c.submitted += 1
+                    else:
+                        c.rejected[status.value] += 1
+            # Wake the scheduler only if it must act sooner than it planned: events to
+            # publish, or (realtime) a wire event before its deadline. On a busy bus a
+            # new frame only joins the queue, and the wake would be wasted.
+            due = bool(self.events) or not realtime
+            if realtime and not due:
+                nxt = model.next_event_ns()
+                deadline = self.deadline_ns
+                due = nxt is not None and (deadline is None or nxt < deadline)
+        return due
 
     # -- deliveries -------------------------------------------------------------------------
 
-    def _publish(self, events: list[BusEvent], payloads: list[bytes],
-                 time_event_ns: int | None = None) -> bool:
-        """Publish bus events, rx batches and (lockstep) a TIME event, in that order;
-        False if the session closed under us while shutting down. Only the scheduler
-        thread publishes on the rx key, so this runs outside the lock."""
-        put = self.pub.put
+    def _plan(self, events: list[tuple[str | None, BusEvent]], deliveries: list[Delivery],
+              time_event_ns: int | None = None) -> list[tuple[str | None, bytes]]:
+        """What to publish for these events and deliveries, in order, as (destination,
+        payload): a node's own key, or None for the bus's rx stream. Marks what each node
+        was sent (``_Route.last_seq``) and queues everything for the log. Under the lock."""
+        plan: list[tuple[str | None, bytes]] = []
+        routes = self.attached
+        to_all = any(not r.own for r in routes.values())
+        for dest, ev in events:
+            if dest is None:
+                if to_all:
+                    plan.append((None, ev.pack()))
+            else:
+                plan.append((dest, ev.pack()))
+            if dest is None or ev.event is not EventKind.TIME:
+                self.log_items.append(ev)
+        if deliveries:
+            node_ids = self.node_ids
+            # A delivery to a node that has gone reaches nobody; the log keeps the wire's view.
+            live = [d for d in deliveries if d.to is None or d.to in routes]
+            if live:
+                last = live[-1].seq
+                if to_all:
+                    plan.extend((None, p) for p in pack_rx_batch(live, node_ids))
+                for name, r in routes.items():
+                    if not r.own:
+                        r.last_seq = last
+                        continue
+                    mine = [d for d in live if r.takes(d, name)]
+                    if mine:
+                        r.last_seq = mine[-1].seq
+                        plan.extend((r.key, p) for p in pack_rx_batch(mine, node_ids))
+            self.log_items.append(deliveries)
+            self.log_deliveries += len(deliveries)
+            self.deliveries_published += len(deliveries)
+        if time_event_ns is not None:
+            ev = BusEvent(EventKind.TIME, 0, "", time_event_ns, mode=Mode.LOCKSTEP)
+            payload = ev.pack()
+            if to_all:
+                plan.append((None, payload))
+            plan.extend((r.key, payload) for r in routes.values() if r.own and r.want_time)
+            self.log_items.append(ev)
+        self.rx_messages_published += len(plan)
+        return plan
+
+    def _take_log(self) -> list[bytes]:
+        """The log's pending items as payloads (deliveries packed together), and clear it.
+        Under the lock."""
+        out: list[bytes] = []
+        run: list[Delivery] = []
+        for item in self.log_items:
+            if isinstance(item, list):
+                run.extend(item)
+                continue
+            if run:
+                out.extend(pack_rx_batch(run, self.node_ids))
+                run = []
+            out.append(item.pack())
+        if run:
+            out.extend(pack_rx_batch(run, self.node_ids))
+        self.log_items = []
+        self.log_deliveries = 0
+        return out
+
+    def _publish(self, plan: list[tuple[str | None, bytes]], log_payloads: list[bytes]) -> bool:
+        """Publish a plan (see :meth:`_plan`) and log payloads, in that order; False if the
+        session closed under us while shutting down. Only the scheduler thread publishes to
+        nodes and the log, so this runs outside the lock."""
+        pubs = self._node_pubs
         try:
-            for ev in events:
-                put(ev.pack())
-            for p in payloads:
-                put(p)
-            if time_event_ns is not None:
-                put(BusEvent(EventKind.TIME, 0, "", time_event_ns, mode=Mode.LOCKSTEP).pack())
+            for dest, payload in plan:
+                if dest is None:
+                    self.pub.put(payload)
+                    continue
+                pub = pubs.get(dest)
+                if pub is None:
+                    pub = pubs[dest] = self._declare_pub(dest)
+                pub.put(payload)
+            for payload in log_payloads:
+                self.log_pub.put(payload)
         except zenoh.ZError:
             if self._stop.is_set():
                 return False
             raise
         return True
+
+    def _forget_gone(self) -> None:
+        """Undeclare the own-stream publishers of nodes that have gone (scheduler thread;
+        under the round lock, as lockstep rounds publish from zenoh's threads)."""
+        with self._step_lock:
+            with self.lock:
+                live = {r.key for r in self.attached.values() if r.own}
+            for k in [k for k in self._node_pubs if k not in live]:
+                with contextlib.suppress(zenoh.ZError):
+                    self._node_pubs.pop(k).undeclare()
 
     def _schedule_loop(self) -> None:
         """Realtime: deliver when the wall clock reaches each frame's end (no busy loop)."""
@@ -473,25 +686,34 @@ class _Bus:
         clock = self.clock
         period_ns = int(self.arbiter.config.stats_period_s * 1e9)
         next_stats = time.monotonic_ns() + period_ns
+        next_log = 0
         timed_out = False
         while not self._stop.is_set():
             self.wake.clear()
+            mono = time.monotonic_ns()
             with self.lock:
                 now = max(clock.wall_ns(), model.now_ns)
                 deliveries = model.advance(now)
                 events, self.events = self.events, []
                 nxt = model.next_event_ns()
                 self.deadline_ns = nxt
-                payloads = pack_rx_batch(deliveries, self.node_ids) if deliveries else []
-                self.deliveries_published += len(deliveries)
-                self.rx_messages_published += len(payloads)
-            if not self._publish(events, payloads):
+                plan = self._plan(events, deliveries) if deliveries or events else []
+                # Recorders are not waited on: one log message per period, not per delivery.
+                log_payloads: list[bytes] = []
+                if self.log_items and mono >= next_log:
+                    log_payloads = self._take_log()
+                    next_log = mono + LOG_PERIOD_NS
+                log_pending = bool(self.log_items)
+            if not self._publish(plan, log_payloads):
                 return
             mono = time.monotonic_ns()
             if mono >= next_stats:
                 self._publish_stats()
+                self._forget_gone()
                 next_stats = max(next_stats + period_ns, mono)
             timeout_ns = next_stats - mono
+            if log_pending:
+                timeout_ns = min(timeout_ns, max(0, next_log - mono))
             if nxt is not None:
                 timeout_ns = min(timeout_ns, nxt - clock.wall_ns())
                 if timed_out and not deliveries and not events:
@@ -504,34 +726,65 @@ class _Bus:
                     continue  # due already: advance again without sleeping
             timed_out = not self.wake.wait(timeout_ns / 1e9)
 
-    def _caught_up(self) -> list[str]:
-        """Attached nodes that have not yet handled every published delivery."""
-        n = self.next_seq
-        return [name for name in self.attached
-                if self.idle.get(name, (-1, 0))[0] < n]
+    def _behind(self) -> list[str]:
+        """Attached nodes that owe an answer: not yet caught up with what they were sent
+        (or, just attached, not yet heard from). Under the lock."""
+        idle = self.idle
+        return [name for name, r in self.attached.items()
+                if (i := idle.get(name)) is None or i[0] <= r.last_seq]
+
+    def _owed(self, deliveries: list[Delivery]) -> bool:
+        """Whether any attached node takes one of ``deliveries`` (and so must answer)."""
+        for name, r in self.attached.items():
+            if not r.own:
+                return True
+            for d in deliveries:
+                if r.takes(d, name):
+                    return True
+        return False
 
     def _lockstep_loop(self) -> None:
-        """Lockstep rounds: when every node is caught up, deliver up to one quantum of bus
-        time (never past any node's promise or the current world frame), then wait again.
+        """Lockstep: the round runs where its inputs arrive (:meth:`_step`, called by the
+        tx, token, fault and clock handlers on zenoh's threads); this thread only checks
+        the barrier deadline and publishes the stats."""
+        while not self._stop.is_set():
+            self._step()
+            self._forget_gone()
+            self.wake.wait(0.05)
+
+    def _kick(self) -> None:
+        """Something changed: lockstep, run a round if the wire may move; else wake the
+        realtime scheduler."""
+        if self.clock.mode is Mode.LOCKSTEP:
+            self._step()
+        else:
+            self.wake.set()
+
+    def _step(self) -> None:
+        """One lockstep round: if every node is caught up, deliver up to one quantum of bus
+        time (never past any node's promise or the current world frame) and publish it;
+        then the nodes that were sent something answer, and their Idle runs the next
+        round. Deliveries nobody takes need no answer, so the wire runs on through them in
+        the same round, and when nothing is owed up to where it may go, a ``TIME`` event
+        says so.
 
         Every node answers the deliveries it took at their bus time, and the wire only
         moves once all answers are in, so the order and timing on the bus follow from the
-        inputs alone: same scenario and seed, same bits.
+        inputs alone: same scenario and seed, same bits. Rounds are serialised (one at a
+        time, published in order) whichever thread runs them.
         """
+        if self._stop.is_set():
+            return
         model = self.model
         clock = self.clock
         cfg = self.arbiter.config
-        period_ns = int(cfg.stats_period_s * 1e9)
-        next_stats = time.monotonic_ns() + period_ns
-        waiting_since: float | None = None
-        last_time_event = -1
-        while not self._stop.is_set():
-            self.wake.clear()
-            published_time = None
+        with self._step_lock:
             with self.lock:
                 events, self.events = self.events, []
-                deliveries: list[Any] = []
-                behind = self._caught_up()
+                deliveries: list[Delivery] = []
+                time_event = None
+                behind = self._behind()
+                waiting_since = self._waiting_since
                 if behind and waiting_since is not None and (
                         time.monotonic() - waiting_since > cfg.barrier_deadline_s):
                     # A node that does not answer (stopped, or never calls recv()) must not
@@ -539,41 +792,42 @@ class _Bus:
                     self.missed_barriers += 1
                     log.warning("%s: lockstep barrier missed by %s", self.channel, behind)
                     for name in behind:
-                        self.idle[name] = (self.next_seq, NEVER_NS)
+                        self.idle[name] = (self.attached[name].last_seq + 1, NEVER_NS)
                     behind = []
                 if not behind and waiting_since is not None:
                     self.round_wait_s += time.monotonic() - waiting_since
                     self.slowest[self.last_idle_node] += 1
+                    self._waiting_since = None
                 if not behind:
                     horizon = clock.tick_ns + cfg.frame_ns if clock.ticks else 0
                     safe = min([horizon, *(p for _, p in self.idle.values())])
+                    owed = False
                     nxt = model.next_event_ns()
-                    while nxt is not None and nxt <= safe and not deliveries:
+                    while nxt is not None and nxt <= safe and not owed:
                         target = min(safe, max(nxt, model.now_ns) + cfg.quantum_ns)
-                        deliveries = model.advance(target)
-                        if not deliveries:
-                            nxt = model.next_event_ns()  # a step that delivered nothing
+                        got = model.advance(target)
+                        if got:
+                            deliveries.extend(got)
+                            owed = self._owed(got)
+                        nxt = model.next_event_ns()
                     if deliveries:
-                        self.next_seq = deliveries[-1].seq + 1
                         self.rounds += 1
-                        waiting_since = self.published_at = time.monotonic()
-                    else:
-                        waiting_since = None
-                        t_done = min(safe, horizon)
-                        if clock.ticks and t_done > last_time_event:
-                            published_time = last_time_event = t_done
-                payloads = pack_rx_batch(deliveries, self.node_ids) if deliveries else []
-                self.deliveries_published += len(deliveries)
-                self.rx_messages_published += len(payloads)
-            if not self._publish(events, payloads, published_time):
-                return
+                    if not owed and clock.ticks and safe > self.last_time_ns:
+                        # Nothing left to deliver up to safe and nobody to answer: every
+                        # delivery up to there is out.
+                        time_event = self.last_time_ns = safe
+                plan = self._plan(events, deliveries, time_event) if (
+                    events or deliveries or time_event is not None) else []
+                if deliveries and self._behind():
+                    self._waiting_since = self.published_at = time.monotonic()
+                flush = time_event is not None or self.log_deliveries >= LOG_FLUSH_DELIVERIES
+                log_payloads = self._take_log() if flush and self.log_items else []
+            if plan or log_payloads:
+                self._publish(plan, log_payloads)
             mono = time.monotonic_ns()
-            if mono >= next_stats:
+            if mono >= self._next_stats:
                 self._publish_stats()
-                next_stats = max(next_stats + period_ns, mono)
-            if payloads:
-                continue  # nodes answer; their Idle messages wake us
-            self.wake.wait(min(0.05, max(0.0, (next_stats - mono) / 1e9)))
+                self._next_stats = max(self._next_stats + self._stats_period_ns, mono)
 
     # -- stats ------------------------------------------------------------------------------
 
@@ -705,7 +959,7 @@ class Arbiter:
             return
         if self.clock.on_tick(tick.sim_time_ns):
             for bus in self.buses.values():
-                bus.wake.set()
+                bus._kick()
 
     def ready_line(self) -> str:
         """The machine-readable line printed once the arbiter serves its buses."""

@@ -31,13 +31,18 @@ Semantics, as close to SocketCAN as the model allows:
   queued, the bus tells the arbiter it is caught up (an ``Idle`` message); a device that
   also sends on the world's ticks opens the bus with ``lockstep_ticked=True`` and calls
   :meth:`HilBus.lockstep_ready` after each tick. The arbiter moves the wire on only when
-  every node is caught up, so runs are repeatable to the bit. A node that never calls
-  ``recv()`` holds the bus until the arbiter's barrier deadline.
+  every node it delivered to is caught up, so runs are repeatable to the bit. A node that
+  never calls ``recv()`` holds the bus until the arbiter's barrier deadline. Frames sent in
+  answer to a delivery (and a ticked node's frames before its ``lockstep_ready``) travel
+  with the ``Idle`` that follows them, in one message; their bus times are those of the
+  ``send()`` calls.
 * ``receive_own_messages=True``: the sender's echo arrives in wire order (``is_rx`` False),
   as with SocketCAN's ``CAN_RAW_RECV_OWN_MSGS``.
-* Filters (``can_filters`` / ``set_filters``, python-can's matching rules) are applied as
-  frames arrive, so a frame no filter passes never wakes the app (and, in lockstep, leaves
-  the node caught up). Error frames always pass, as SocketCAN's error mask would let them.
+* Filters (``can_filters`` / ``set_filters``, python-can's matching rules) are applied by
+  the arbiter, which sends the node only what they pass (a node with filters, or without
+  its own echo, reads its own stream), and again as frames arrive: a frame no filter
+  passes never reaches the process, and in lockstep the node owes no answer for it. Error
+  frames always pass, as SocketCAN's error mask would let them.
 * ``fileno()`` is the read end of a pipe that holds a byte exactly while received frames
   are queued, so ``select``, ``can.Notifier`` with an asyncio loop and ``loop.add_reader``
   all work.
@@ -94,15 +99,21 @@ from hil.vcan.wire import (
     KIND_EVENT,
     KIND_RX,
     NEVER_NS,
+    ROUTE_ALL,
+    ROUTE_OWN,
     Barrier,
     BusEvent,
     EventKind,
     Idle,
     Mode,
+    Subscribe,
     arbiter_token_key,
     arbiter_token_wildcard,
+    filters_from_python_can,
     iter_rx_records,
+    node_rx_key,
     node_token_key,
+    pack_bundle,
     pack_tx_at,
     pack_tx_frame,
     rx_key,
@@ -118,7 +129,6 @@ log = logging.getLogger(__name__)
 ENV_ENDPOINT = "ANTS_HIL_ENDPOINT"
 ENV_RUN = "ANTS_HIL_RUN"
 DEFAULT_RUN = "dev"
-RX_CHANNEL_SAMPLES = 4096  # zenoh-side buffer of rx messages (each a batch of frames)
 _FD_LENGTHS = frozenset(CAN_FD_LENGTHS)
 _MAX_STD_ID = 0x7FF
 _MAX_EXT_ID = 0x1FFFFFFF
@@ -126,17 +136,17 @@ _MAX_EXT_ID = 0x1FFFFFFF
 
 _open_buses: weakref.WeakSet[HilBus] = weakref.WeakSet()
 
-# The rx thread hands frames to the app thread; with CPython's default 5 ms switch interval
-# a thread woken for a frame can wait that long for the GIL, which caps a lockstep bench
-# at a few hundred rounds a second. 0.1 ms (or $HIL_SWITCH_US) once a bus is opened.
+# zenoh's receiving thread hands frames to the app thread; with CPython's default 5 ms
+# switch interval either can wait that long for the GIL, which caps a lockstep bench at a
+# few hundred rounds a second. 0.1 ms (or $HIL_SWITCH_US) once a bus is opened.
 _SWITCH_INTERVAL_S = float(os.environ.get("HIL_SWITCH_US", "100")) / 1e6
 
 
 @atexit.register
 def _shutdown_open_buses() -> None:
-    # A bus left open at exit still has its rx thread blocked in zenoh (native code); if the
-    # interpreter finalised first, that thread would be killed mid-native-frame and abort
-    # the process. atexit runs before finalisation, so close what the user did not.
+    # A bus left open at exit still has zenoh threads that call into Python; if the
+    # interpreter finalised first, one could be killed mid-callback and abort the process.
+    # atexit runs before finalisation, so close what the user did not.
     for bus in list(_open_buses):
         bus.shutdown()
 
@@ -242,6 +252,12 @@ class HilBus(can.BusABC):
             raise VcanInitializationError(f"HilBus: {exc}") from None
         self.channel_info = f"hil {self.channel} node {self.node} ({self.endpoint}, run {self.run})"
         self._receive_own = bool(receive_own_messages)
+        # A node that takes every frame, its echo included, reads the bus's one rx stream;
+        # any other reads its own, which carries only what it keeps (it is not woken for
+        # the rest, and a lockstep arbiter does not wait on it for frames it never sees).
+        self._route = ROUTE_ALL if self._receive_own and not can_filters else ROUTE_OWN
+        self._subscribed: Subscribe | None = None
+        self._sub_filters = filters_from_python_can(can_filters)
         self._fd = bool(fd)
         self._can_protocol = can.CanProtocol.CAN_FD if self._fd else can.CanProtocol.CAN_20
         self._rx_limit = int(rx_queue_size)
@@ -269,12 +285,16 @@ class HilBus(can.BusABC):
         self._promise = 0 if lockstep_ticked else NEVER_NS
         self._app_waiting = False
         self._idle_sent: tuple[int, int] | None = None
+        # Lockstep: frames sent while an Idle is sure to follow (in answer to a delivery,
+        # or by a ticked node before its lockstep_ready) travel with it, in one message.
+        self._ticked = bool(lockstep_ticked)
+        self._in_reaction = False  # recv() handed the app a delivery; no Idle since
+        self._held: list[bytes] = []
         self._rfd, self._wfd = os.pipe()
         os.set_blocking(self._rfd, False)
         os.set_blocking(self._wfd, False)
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
-        self._rx_thread: threading.Thread | None = None
         try:
             self._open(config, attach_timeout)
             if bitrate is not None and int(bitrate) != self.bitrate_bps:
@@ -318,16 +338,6 @@ class HilBus(can.BusABC):
                 f"{self.run!r}; {where}"
             )
         self._session_id = str(session.zid())
-        # A Rust-side channel drained by our own thread: the zenoh thread never waits for
-        # the GIL (a direct callback would), and a daemon thread never blocks exit.
-        rx_sub = session.declare_subscriber(
-            rx_key(self.run, self.channel), zenoh.handlers.FifoChannel(RX_CHANNEL_SAMPLES)
-        )
-        self._entities.append(rx_sub)
-        self._entities.append(session.liveliness().declare_subscriber(
-            arbiter_token_key(self.run, self.channel),
-            zenoh.handlers.Callback(self._on_arbiter_token, indirect=False),
-        ))
         self._pub = session.declare_publisher(
             tx_key(self.run, self.channel, self.node),
             congestion_control=zenoh.CongestionControl.BLOCK,
@@ -335,14 +345,21 @@ class HilBus(can.BusABC):
             express=True,  # send at once, not batched with what follows: latency first
         )
         self._entities.append(self._pub)
-        self._rx_thread = threading.Thread(
-            target=self._rx_loop, args=(rx_sub.handler,), name=f"hilbus-{self.node}-rx",
-            daemon=True,
-        )
-        self._rx_thread.start()
+        # Batches are handled on zenoh's own receiving thread, as they arrive: a Python
+        # thread in between would cost every delivery one more thread wake-up (the slow
+        # part of a lockstep round trip). The handler only parses, queues and signals.
+        self._entities.append(session.declare_subscriber(
+            rx_key(self.run, self.channel) if self._route == ROUTE_ALL
+            else node_rx_key(self.run, self.channel, self.node, self._session_id),
+            zenoh.handlers.Callback(self._on_sample, indirect=False),
+        ))
+        self._entities.append(session.liveliness().declare_subscriber(
+            arbiter_token_key(self.run, self.channel),
+            zenoh.handlers.Callback(self._on_arbiter_token, indirect=False),
+        ))
         # Subscribed first, token second: the ATTACHED event cannot pass us by.
         self._entities.append(session.liveliness().declare_token(
-            node_token_key(self.run, self.channel, self.node, self._session_id)
+            node_token_key(self.run, self.channel, self.node, self._session_id, self._route)
         ))
         if not self._attached.wait(attach_timeout):
             raise VcanInitializationError(
@@ -354,12 +371,35 @@ class HilBus(can.BusABC):
                 f"node name {self.node!r} is already attached to {self.channel}; pick another "
                 "node= (or leave it out for a generated one)"
             )
+        # What we take, before anything else we say: the arbiter applies it first.
+        self._subscribe(self._sub_filters)
         if self.mode is Mode.LOCKSTEP:
             # Announce our promise at once: 0 for a ticked node (hold the wire until its
             # first lockstep_ready), "never" for a node that only answers frames.
             with self._rx_lock:
                 self._idle_sent = (self._seen_seq, self._promise)
                 self._pub.put(Idle(*self._idle_sent).pack())
+
+    def _subscribe(self, filters: Any, want_time: bool = False) -> None:
+        """Own route: tell the arbiter what this node takes (only when it changes)."""
+        if self._route != ROUTE_OWN or self._closed:
+            return
+        prev = self._subscribed
+        sub = Subscribe(filters, self._receive_own,
+                        want_time or (prev is not None and prev.want_time))
+        if sub == prev:
+            return
+        self._subscribed = sub
+        with contextlib.suppress(zenoh.ZError):
+            self._pub.put(sub.pack())
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        # python-can's hook for set_filters (and the constructor's can_filters): the arbiter
+        # sends only what they pass; recv() applies them as well, so a change in flight
+        # never lets through what the new filters refuse.
+        self._sub_filters = filters_from_python_can(filters)
+        if self._my_id:
+            self._subscribe(self._sub_filters)
 
     def _served_channels(self, session: zenoh.Session, timeout: float) -> set[str]:
         served: set[str] = set()
@@ -379,16 +419,8 @@ class HilBus(can.BusABC):
 
     # -- receiving --------------------------------------------------------------------------
 
-    def _rx_loop(self, handler: Any) -> None:
-        """Turn rx batches into Messages (runs on this bus's own daemon thread)."""
-        while True:
-            try:
-                sample = handler.recv()
-            except zenoh.ZError:
-                return  # subscriber undeclared
-            self._on_sample(sample)
-
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Turn an rx batch into Messages, or follow a bus event (on zenoh's thread)."""
         payload = sample.payload.to_bytes()
         try:
             kind = payload[0] if payload else 0
@@ -436,7 +468,7 @@ class HilBus(can.BusABC):
             if flags & FLAG_ERROR:
                 self._follow_state(msg)
             elif filters and not matches(msg):
-                continue  # filtered here, on the rx thread: the app is not even woken
+                continue  # filtered here, on arrival: the app is not even woken
             msgs.append((msg, t_end))
         if t_end:
             self.bus_time_ns = t_end
@@ -452,17 +484,27 @@ class HilBus(can.BusABC):
 
     def _report_idle_locked(self, nothing_new: bool = False) -> None:
         """Lockstep: tell the arbiter we are caught up — the app waits in recv() with
-        nothing queued, or a batch brought it nothing while its queue was empty."""
+        nothing queued, or a batch brought it nothing while its queue was empty — with
+        the frames held for this moment in the same message."""
         if self.mode is not Mode.LOCKSTEP or self._rx_queue:
             return
         if not (self._app_waiting or nothing_new):
             return
+        if self._app_waiting:
+            self._in_reaction = False
         state = (self._seen_seq, self._promise)
-        if state == self._idle_sent or self._closed:
+        if state != self._idle_sent and not self._closed:
+            self._idle_sent = state
+            self._held.append(Idle(*state).pack())
+        self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        """Send the held messages, as one (a bundle) if there are several."""
+        held, self._held = self._held, []
+        if not held or self._closed:
             return
-        self._idle_sent = state
         with contextlib.suppress(zenoh.ZError):
-            self._pub.put(Idle(*state).pack())
+            self._pub.put(held[0] if len(held) == 1 else pack_bundle(held))
 
     def lockstep_ready(self, until_ns: int) -> None:
         """Promise the lockstep arbiter: unprompted, this node sends nothing that enters
@@ -551,6 +593,7 @@ class HilBus(can.BusABC):
                     msg, t_end = q.popleft()
                     self._consumed_t_end = t_end
                     self._app_waiting = False
+                    self._in_reaction = True
                     if not q:
                         with contextlib.suppress(OSError):  # EAGAIN; EBADF once closed
                             os.read(self._rfd, 64)
@@ -602,7 +645,14 @@ class HilBus(can.BusABC):
                 # answers), or the frame's own timestamp if that lies later (SO_TXTIME).
                 # Both are deterministic; the wall clock never enters.
                 at = max(self._consumed_t_end, round(msg.timestamp * 1e9))
-                self._pub.put(pack_tx_at(at, msg.arbitration_id, flags, msg.dlc, data))
+                payload = pack_tx_at(at, msg.arbitration_id, flags, msg.dlc, data)
+                with self._rx_lock:
+                    self._held.append(payload)
+                    # An Idle is sure to follow an answer (the app's next recv()) and a
+                    # ticked node's frames (its lockstep_ready()): they go with it. Any
+                    # other frame goes now.
+                    if not (self._in_reaction or self._ticked):
+                        self._flush_locked()
             else:
                 self._pub.put(pack_tx_frame(msg.arbitration_id, flags, msg.dlc, data))
         except zenoh.ZError as exc:
@@ -642,7 +692,9 @@ class HilBus(can.BusABC):
             token = self._barrier_token
             self._barriers[str(token)] = done
         try:
-            self._pub.put(Barrier(token).pack())
+            with self._rx_lock:
+                self._held.append(Barrier(token).pack())  # behind everything sent before
+                self._flush_locked()
             if not done.wait(timeout):
                 raise VcanOperationError(
                     f"the arbiter of {self.channel} did not confirm a barrier in {timeout} s")
@@ -670,6 +722,8 @@ class HilBus(can.BusABC):
 
         When it returns True, every delivery up to ``t_ns`` is already queued for ``recv``.
         """
+        if self._route == ROUTE_OWN and not (self._subscribed and self._subscribed.want_time):
+            self._subscribe(self._sub_filters, want_time=True)  # TIME events from now on
         with self._time_cond:
             return self._time_cond.wait_for(lambda: self._time_event_ns >= t_ns, timeout)
 
@@ -684,6 +738,7 @@ class HilBus(can.BusABC):
         if self._closed:
             return
         with self._rx_lock:
+            self._flush_locked()  # what the app has sent goes out before the node leaves
             self._closed = True
             with contextlib.suppress(OSError):
                 os.write(self._wfd, b"\x01")  # wake any recv() blocked in select
@@ -694,8 +749,6 @@ class HilBus(can.BusABC):
         if self._session is not None:
             with contextlib.suppress(zenoh.ZError):
                 self._session.close()
-        if self._rx_thread is not None:
-            self._rx_thread.join(timeout=5)
         for fd in (self._rfd, self._wfd):
             with contextlib.suppress(OSError):
                 os.close(fd)
