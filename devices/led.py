@@ -8,6 +8,12 @@ at what percent of each LED's calibrated on-axis intensity, for how long in sim 
 pulse is timed by the LED's own crystal, the sail clock: Duration_us of sail time lasts
 Duration_us / (1 + drift) of sim time.
 
+LED_Sequence (CAN FD, no E2E; ICD "LED sequences") hands the array an on-off pattern of up to
+320 symbols, played on the LED's own clock from receipt (Append 0) or from the end of the
+sequence playing now (Append 1): one emission per lit run, all published at once, timed in
+sim time by the sail clock's drift. The world keeps emissions in time order and an emission
+replaces everything from its start on, so any later LED_Cmd, SAFE or reset cancels the rest.
+
 Commands are checked in this order (AckResult in LED_Status): Crc, Counter (E2E, counted);
 range — Mode 0 … 2, Intensity_pct ≤ 100, a PULSE needs Duration_us ≥ 1 and a non-zero
 Pattern (REJECTED_RANGE, counted); state — only an OPERATIONAL node obeys (REJECTED_STATE,
@@ -24,6 +30,7 @@ counters only. LED_Status and the heartbeat go out each second.
 
 from __future__ import annotations
 
+import bisect
 import enum
 import math
 from collections.abc import Sequence
@@ -84,6 +91,9 @@ class LedDevice(DeviceNode):
     NODE_ID = 5
     HEARTBEAT = "LED_Heartbeat"
     CMD_ID = 0x0D0
+    SEQ_ID = 0x550
+    MAX_SYMBOLS = 320
+    MIN_SYMBOL_US = 100
     NMT_ID = 0x000
     FSW_HEARTBEAT_ID = 0x701
 
@@ -100,7 +110,11 @@ class LedDevice(DeviceNode):
             raise ValueError(f"LedDevice failed_mask = {failed_mask!r}: expected 0 … 255")
         self.intensity_100_w_sr = intensity
         self.failed_mask = failed_mask
-        self.emission: Emission | None = None
+        # What the array does, in time order (future runs of a sequence included); each
+        # emission holds from its start until the next one.
+        self.schedule: list[Emission] = []
+        self.seq_end_ns: int | None = None  # where the last sequence accepted ends
+        self.sequences = 0
         self.last_pattern = 0
         self.last_intensity_pct = 0.0
         self.pulse_count = 0
@@ -111,11 +125,38 @@ class LedDevice(DeviceNode):
         self.safe_by_watchdog = False
 
     # -- what the array does -----------------------------------------------------------------
+    @property
+    def emission(self) -> Emission | None:
+        """The emission set last (the end of the schedule), or None."""
+        return self.schedule[-1] if self.schedule else None
+
+    def emission_at(self, sim_ns: int) -> Emission | None:
+        """The emission in force at ``sim_ns`` (the last one started by then), or None."""
+        k = bisect.bisect_right([e.sim_time_ns for e in self.schedule], sim_ns)
+        return self.schedule[k - 1] if k else None
+
+    def _replace(self, emissions: list[Emission]) -> list[Emission]:
+        """Emissions from the first one's start on replace the schedule's (as the world
+        does with them); returns them."""
+        if emissions:
+            t0 = emissions[0].sim_time_ns
+            self.schedule = [e for e in self.schedule if e.sim_time_ns < t0] + emissions
+            # Emissions that ended long ago are of no more use.
+            while len(self.schedule) > 1 and self.schedule[1].sim_time_ns <= t0:
+                self.schedule.pop(0)
+        return emissions
+
+    def _pending_after(self, sim_ns: int) -> bool:
+        return bool(self.schedule) and self.schedule[-1].sim_time_ns > sim_ns
+
     def state_at(self, sim_ns: int) -> LedState:
         """The array's state at ``sim_ns`` (LED_Status State)."""
         if self.state is NodeState.FAULT:
             return LedState.FAULT
-        e = self.emission
+        e = self.emission_at(sim_ns)
+        if self.seq_end_ns is not None and sim_ns < self.seq_end_ns and e is not None and (
+                e.duration_ns != UNTIL_FURTHER_NOTICE):
+            return LedState.PULSING  # between the lit runs of a sequence as well
         if e is None or e.mask == 0 or e.intensity_pct <= 0.0 or sim_ns < e.sim_time_ns:
             return LedState.OFF
         if e.duration_ns == UNTIL_FURTHER_NOTICE:
@@ -148,11 +189,14 @@ class LedDevice(DeviceNode):
         return ([Out(self.heartbeat(sim_ns), sim_ns + HEARTBEAT_OFFSET_NS), Out(status, at)],
                 emission)
 
-    def on_frame(self, msg: can.Message, sim_ns: int) -> tuple[list[Out], Emission | None]:
+    def on_frame(self, msg: can.Message, sim_ns: int
+                 ) -> tuple[list[Out], Emission | list[Emission] | None]:
         """A frame from the bus (``sim_ns`` its start of frame); returns frames to send and,
         if the LEDs change, the emission."""
         if msg.arbitration_id == self.FSW_HEARTBEAT_ID:
             return self._on_fsw_heartbeat(msg, sim_ns)
+        if msg.arbitration_id == self.SEQ_ID:
+            return [], self._on_sequence(msg, sim_ns)
         if msg.arbitration_id not in (self.CMD_ID, self.NMT_ID):
             return [], None
         if self.boot_sim_ns is None:
@@ -186,14 +230,62 @@ class LedDevice(DeviceNode):
             duration_us)
         if mode == LedMode.PULSE:
             self.pulse_count += 1
-        self.emission = Emission(sim_ns, duration, lit, pct, self.intensity_100_w_sr)
-        return [], self.emission
+        self.seq_end_ns = None
+        (e,) = self._replace([Emission(sim_ns, duration, lit, pct, self.intensity_100_w_sr)])
+        return [], e
 
-    def fail(self, mask: int, sim_ns: int) -> tuple[list[Out], Emission | None]:
+    def _on_sequence(self, msg: can.Message, sim_ns: int) -> list[Emission] | None:
+        """LED_Sequence: the emissions of its lit runs, or None if refused (counted)."""
+        if self.boot_sim_ns is None:
+            self.boot(sim_ns)
+        c = self.check(msg)
+        if c is None or c.result is not AckResult.ACCEPTED:
+            return None
+        s = c.signals
+        period_us, n = int(s["SymbolPeriod_us"]), int(s["NSymbols"])
+        pattern, pct = int(s["Pattern"]), float(s["Intensity_pct"])
+        if (period_us < self.MIN_SYMBOL_US or not 1 <= n <= self.MAX_SYMBOLS or pattern == 0
+                or not 0.0 <= pct <= 100.0 or self.state is not NodeState.OPERATIONAL):
+            self.rejected += 1
+            return None
+        self.sequences += 1
+        bits = int.from_bytes(bytes(msg.data)[8:48], "little")
+        start = sim_ns
+        if int(s["Append"]) and self.seq_end_ns is not None and self.seq_end_ns > sim_ns:
+            start = self.seq_end_ns
+        lit = pattern & ~self.failed_mask
+
+        def at(k: int) -> int:  # symbol k's start in sim time, on the LED's crystal
+            return start + self._sim_duration_ns(k * period_us) if k else start
+
+        out: list[Emission] = []
+        k = 0
+        while k < n:
+            if not (bits >> k) & 1:
+                k += 1
+                continue
+            j = k
+            while j < n and (bits >> j) & 1:
+                j += 1
+            if lit and pct > 0.0:
+                out.append(Emission(at(k), at(j) - at(k), lit, pct, self.intensity_100_w_sr))
+                self.pulse_count += 1
+            k = j
+        self.seq_end_ns = at(n)
+        if start == sim_ns and not out:
+            # Replacing with a dark sequence: the array goes dark now.
+            out.append(Emission(sim_ns, UNTIL_FURTHER_NOTICE, 0, 0.0, self.intensity_100_w_sr))
+        if start == sim_ns and out and out[0].sim_time_ns > sim_ns:
+            # Replace from receipt on: dark until the first lit run.
+            out.insert(0, Emission(sim_ns, UNTIL_FURTHER_NOTICE, 0, 0.0,
+                                   self.intensity_100_w_sr))
+        return self._replace(out) or None
+
+    def fail(self, mask: int, sim_ns: int) -> tuple[list[Out], Emission | list[Emission] | None]:
         """Fault injection: the LEDs in ``mask`` fail now (they go dark and stay dark).
 
         Returns the LED_Emcy (the failed mask in Detail; FAULT when none is left) and the
-        emission without them, if the array was lit.
+        emission(s) without them, if the array was lit or a sequence is still to play.
         """
         if self.boot_sim_ns is None:
             self.boot(sim_ns)
@@ -205,26 +297,33 @@ class LedDevice(DeviceNode):
             self.state = NodeState.FAULT
         emcy = self.encode("LED_Emcy", State=int(self.state), ErrorCode=EMCY_DEVICE_SPECIFIC,
                            ErrorRegister=0x01, Detail=self.failed_mask)
-        emission = None
-        e = self.emission
-        if e is not None and self.state_at(sim_ns) in (LedState.ON, LedState.PULSING) and (
-                e.mask & new):
-            if e.mask & ~self.failed_mask:
-                left = e.duration_ns if e.duration_ns == UNTIL_FURTHER_NOTICE else max(
-                    1, e.sim_time_ns + e.duration_ns - sim_ns)
-                self.emission = Emission(sim_ns, left, e.mask & ~self.failed_mask,
-                                         e.intensity_pct, e.intensity_100_w_sr)
-                emission = self.emission
-            else:
-                emission = self._lights_out(sim_ns)
-        return [Out(emcy)], emission
+        e = self.emission_at(sim_ns)
+        keep = ~self.failed_mask
+        lit_now = e is not None and self.state_at(sim_ns) in (LedState.ON, LedState.PULSING)
+        future = [f for f in self.schedule if f.sim_time_ns > sim_ns]
+        if not ((lit_now and e is not None and e.mask & new)
+                or any(f.mask & new for f in future)):
+            return [Out(emcy)], None
+        # From now on without the failed LEDs: what is lit now, and the runs still to come
+        # (the emission at sim_ns replaces them in the world, so they are sent again).
+        now = Emission(sim_ns, UNTIL_FURTHER_NOTICE, 0, 0.0, self.intensity_100_w_sr)
+        if lit_now and e is not None and e.mask & keep:
+            left = e.duration_ns if e.duration_ns == UNTIL_FURTHER_NOTICE else max(
+                1, e.sim_time_ns + e.duration_ns - sim_ns)
+            now = Emission(sim_ns, left, e.mask & keep, e.intensity_pct, e.intensity_100_w_sr)
+        emissions = self._replace(
+            [now] + [f._replace(mask=f.mask & keep) for f in future if f.mask & keep])
+        return [Out(emcy)], emissions[0] if len(emissions) == 1 else emissions
 
     # -- helpers -------------------------------------------------------------------------------
     def _lights_out(self, sim_ns: int) -> Emission | None:
         """All LEDs off from ``sim_ns``; None when nothing was lit (no news for the world)."""
-        lit = self.state_at(sim_ns) in (LedState.ON, LedState.PULSING)
-        self.emission = Emission(sim_ns, UNTIL_FURTHER_NOTICE, 0, 0.0, self.intensity_100_w_sr)
-        return self.emission if lit else None
+        lit = self.state_at(sim_ns) in (LedState.ON, LedState.PULSING) or self._pending_after(
+            sim_ns)
+        self.seq_end_ns = None
+        (e,) = self._replace([Emission(sim_ns, UNTIL_FURTHER_NOTICE, 0, 0.0,
+                                       self.intensity_100_w_sr)])
+        return e if lit else None
 
     def _on_fsw_heartbeat(self, msg: can.Message, sim_ns: int) -> tuple[list[Out],
                                                                          Emission | None]:

@@ -223,8 +223,13 @@ class World:
         return True
 
     def add_emission(self, i: int, e: LedEmission) -> None:
-        """An LED emission of sail i (they come in time order)."""
-        self.led_emissions[i].append(e)
+        """An LED emission of sail i. It replaces the array's state from its start on, so
+        emissions already queued from then on (the rest of an LED sequence) are dropped:
+        the list stays in time order."""
+        es = self.led_emissions[i]
+        while es and es[-1].sim_time_ns >= e.sim_time_ns:
+            es.pop()
+        es.append(e)
 
     def set_flash_config(self, i: int, c: FlashSensorConfig) -> None:
         """Sail i's sun sensor set its flash frames (mode, timing, threshold)."""

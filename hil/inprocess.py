@@ -153,8 +153,9 @@ class InProcessBench:
                 return dev.on_frame(msg, t)
             if isinstance(dev, LedDevice):
                 outs, emission = dev.on_frame(msg, t)
-                if emission is not None:
-                    self.world.add_emission(sail, LedEmission(*emission))
+                for e in emission if isinstance(emission, list) else [emission]:
+                    if e is not None:
+                        self.world.add_emission(sail, LedEmission(*e))
                 return outs
             return []
 

@@ -225,7 +225,7 @@ def test_cyclic_bus_load_is_small() -> None:
 
 def test_fd_frames_are_bulk_marked_and_at_most_64_bytes() -> None:
     fd = [m for m in db().messages if m.is_fd]
-    assert {m.name for m in fd} == {"SHU_TxSegment", "SHU_RxSegment"}
+    assert {m.name for m in fd} == {"LED_Sequence", "SHU_TxSegment", "SHU_RxSegment"}
     for m in db().messages:
         if m.is_fd:
             assert group(m) == "BULK"

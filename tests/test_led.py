@@ -207,3 +207,103 @@ def test_flash_frames_run_on_the_sail_clock() -> None:
     assert threshold_sigma(10.0) == pytest.approx(10.0) and threshold_sigma(7.0) == \
         pytest.approx(5.0119, rel=1e-4)
     assert flash_timing(clock, 20, 0).exposure_ns == round(49_000_000 / (1 - 1e-4))
+
+
+# -- LED_Sequence ------------------------------------------------------------------------------
+def _seq(codec: Codec, bits: str, period_us: int = 100_000, append: int = 0,
+         pattern: int = 0x03, pct: float = 100.0) -> can.Message:
+    """LED_Sequence with symbols given as a string of 0/1, symbol 0 first."""
+    word = sum(1 << k for k, b in enumerate(bits) if b == "1")
+    words = {f"Symbols{i}": (word >> (64 * i)) & (2**64 - 1) for i in range(5)}
+    return codec.encode("LED_Sequence", SymbolPeriod_us=period_us, Append=append,
+                        Pattern=pattern, Intensity_pct=pct, NSymbols=len(bits), **words)
+
+
+def _sail_us_to_sim_ns(us: int) -> int:
+    return round(us * 1000 / (1.0 + CLOCK.drift_ppm * 1e-6))
+
+
+def test_sequence_lights_each_run_of_ones_on_the_sail_clock() -> None:
+    dev, codec = _fresh()
+    t0 = 3 * NS + 123
+    _, es = dev.on_frame(_seq(codec, "0110111001"), t0)
+    assert isinstance(es, list)
+    msgs = [LedEmission(*e) for e in es]
+    # dark from receipt, then runs [1, 3), [4, 7), [9, 10) of 100 ms symbols (sail time)
+    p = 100_000
+    assert [(m.sim_time_ns - t0, m.duration_ns, m.mask) for m in msgs] == [
+        (0, UNTIL_FURTHER_NOTICE, 0),
+        (_sail_us_to_sim_ns(1 * p), _sail_us_to_sim_ns(3 * p) - _sail_us_to_sim_ns(p), 0x03),
+        (_sail_us_to_sim_ns(4 * p), _sail_us_to_sim_ns(7 * p) - _sail_us_to_sim_ns(4 * p), 0x03),
+        (_sail_us_to_sim_ns(9 * p), _sail_us_to_sim_ns(10 * p) - _sail_us_to_sim_ns(9 * p), 0x03),
+    ]
+    assert dev.state_at(t0 + _sail_us_to_sim_ns(150_000)) is LedState.PULSING
+    assert dev.state_at(t0 + _sail_us_to_sim_ns(350_000)) is LedState.PULSING  # between runs
+    assert dev.state_at(t0 + _sail_us_to_sim_ns(1_000_000) + 1) is LedState.OFF
+    assert dev.pulse_count == 3
+
+
+def test_appended_sequence_starts_where_the_last_one_ends() -> None:
+    dev, codec = _fresh()
+    t0 = 2 * NS
+    dev.on_frame(_seq(codec, "1100"), t0)
+    _, es = dev.on_frame(_seq(codec, "101", append=1), t0 + 1_000)
+    assert isinstance(es, list)
+    starts = [e.sim_time_ns - t0 for e in es]
+    p = 100_000
+    end = _sail_us_to_sim_ns(4 * p)
+    assert starts == [end, end + _sail_us_to_sim_ns(2 * p)]
+    # Appending after the end: it starts on receipt.
+    late = t0 + 5 * NS
+    _, es = dev.on_frame(_seq(codec, "1", append=1), late)
+    assert es is not None and (es[0] if isinstance(es, list) else es).sim_time_ns == late
+
+
+def test_a_command_cancels_the_rest_of_a_sequence_in_the_device_and_in_the_world() -> None:
+    from envsim.world import World, WorldConfig
+
+    dev, codec = _fresh()
+    t0 = NS
+    _, es = dev.on_frame(_seq(codec, "1010101010"), t0)
+    assert isinstance(es, list) and len(es) == 5
+    world = World(WorldConfig.from_dict({"sails": [{"name": "a"}, {"name": "b"}]}))
+    for e in es:
+        world.add_emission(0, LedEmission(*e))
+    cut = t0 + _sail_us_to_sim_ns(250_000)
+    _, off = dev.on_frame(_cmd(codec, 0), cut)
+    assert off is not None and off.mask == 0
+    world.add_emission(0, LedEmission(*off))
+    starts = [e.sim_time_ns for e in world.led_emissions[0]]
+    assert starts == [es[0].sim_time_ns, es[1].sim_time_ns, cut]  # runs 3 … 5 are gone
+    assert dev.state_at(cut + 1) is LedState.OFF
+    assert [e.sim_time_ns for e in dev.schedule][-1] == cut
+
+
+@pytest.mark.parametrize("kwargs", [dict(period_us=99), dict(pattern=0),
+                                    dict(bits=""), dict(bits="1" * 321)])
+def test_out_of_range_sequences_are_refused_and_counted(kwargs: dict[str, Any]) -> None:
+    dev, codec = _fresh()
+    bits = kwargs.pop("bits", "101")
+    if len(bits) > 320 or not bits:
+        # The DBC's range stops a driver from encoding it: forge the frame by hand.
+        good = _seq(codec, "101", **kwargs)
+        data = bytearray(good.data)
+        data[6:8] = len(bits).to_bytes(2, "little")
+        msg = can.Message(arbitration_id=good.arbitration_id, data=bytes(data), is_fd=True,
+                          is_extended_id=False)
+    else:
+        msg = _seq(codec, bits, **kwargs)
+    _, es = dev.on_frame(msg, NS)
+    assert es is None and dev.rejected == 1 and dev.schedule == []
+
+
+def test_a_failed_led_leaves_the_rest_of_a_sequence_without_it() -> None:
+    dev, codec = _fresh()
+    t0 = NS
+    dev.on_frame(_seq(codec, "1010", pattern=0b11), t0)
+    _, es = dev.fail(0b01, t0 + 50_000_000)  # during the first run
+    assert isinstance(es, list)
+    assert [(e.sim_time_ns - t0, e.mask) for e in es] == [
+        (50_000_000, 0b10), (_sail_us_to_sim_ns(200_000), 0b10)]
+    _, es = dev.fail(0b10, t0 + 150_000_000)  # between runs: the last run goes too
+    assert es is not None and not isinstance(es, list) and es.mask == 0
