@@ -8,6 +8,8 @@ Subcommands (``hil <command> --help`` for each)::
     hil cansend CHANNEL 123#DEADBEEF
     hil bridge CHANNEL --to socketcan:vcan0
     hil report RUN_DIR [--no-animation]
+    hil replay RUN_DIR --sail NAME [--fsw-cmd ...]
+    hil mcap RUN_DIR
 
 ``canbus`` hosts the arbiter of one or more virtual CAN buses and prints the
 ``CAN_CONFIG`` to export; ``candump`` and ``cansend`` behave like can-utils' tools on such a
@@ -326,6 +328,10 @@ def _run_args(p: argparse.ArgumentParser) -> None:
                    help="real-time mode at FACTOR × the wall clock instead of lockstep")
     p.add_argument("--no-report", action="store_true",
                    help="do not write report.html and its plots at the end of the run")
+    p.add_argument("--mcap", action="store_true",
+                   help="record every zenoh stream and CAN frame into RUN_DIR/run.mcap")
+    p.add_argument("--mcap-images", action="store_true",
+                   help="--mcap, with the sensor images (large)")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -337,6 +343,10 @@ def _run(args: argparse.Namespace) -> int:
     overrides = list(args.set)
     if args.realtime is not None:
         overrides += ["run.time_mode=realtime", f"run.realtime_factor={args.realtime}"]
+    if args.mcap:
+        overrides.append("outputs.mcap=true")
+    if args.mcap_images:
+        overrides.append("outputs.mcap_images=true")
     try:
         sc = load(args.scenario, overrides)
     except ScenarioError as exc:
@@ -482,12 +492,42 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- replay and recording ---------------------------------------------------------------------
+
+
+def _replay_args(p: argparse.ArgumentParser) -> None:
+    from hil.replay import add_replay_args
+
+    add_replay_args(p)
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from hil.replay import replay_command
+
+    return replay_command(args)
+
+
+def _mcap_args(p: argparse.ArgumentParser) -> None:
+    from hil.recording import add_mcap_args
+
+    add_mcap_args(p)
+
+
+def _mcap(args: argparse.Namespace) -> int:
+    from hil.recording import mcap_command
+
+    return mcap_command(args)
+
+
 COMMANDS: list[Command] = [
     Command("run", "run a scenario: every process real, a run folder written", _run_args, _run),
     Command("render", "render one sensor image of a scenario, with its truth sidecar",
             _render_args, _render),
     Command("report", "plots, an animation and one HTML page of a run folder", _report_args,
             _report),
+    Command("replay", "feed one sail's recorded device frames to a fresh flight software and "
+            "compare its answers", _replay_args, _replay),
+    Command("mcap", "convert a run folder into one MCAP file", _mcap_args, _mcap),
     Command("canbus", "host the arbiter of virtual CAN buses", _canbus_args, _canbus),
     Command("candump", "print or log the frames of a bus (candump log format)", _candump_args,
             _candump),

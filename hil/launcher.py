@@ -332,6 +332,7 @@ class Run(Launcher):
 
     def __init__(self, sc: Scenario, out_dir: Path, **kwargs: Any) -> None:
         super().__init__(sc, out_dir, **kwargs)
+        self.mcap: Any = None  # hil.recording.McapRecorder when [outputs] mcap
         self.truth_listeners = []
         self.can_listeners = []
         self.world_status: Any = None
@@ -473,6 +474,12 @@ class Run(Launcher):
         self._au_m = get_constants(self.sc.data["run"]["constants"]).au_m
         self.last_sim_ns = 0
         self.run_id = new_run_id()
+        outputs = self.sc.data["outputs"]
+        if outputs["mcap"] or outputs["mcap_images"]:
+            from hil.recording import McapRecorder
+
+            self.mcap = McapRecorder(self.out / "run.mcap", run_id=self.run_id,
+                                     images=bool(outputs["mcap_images"]))
         duration_ns = round(self.sc.data["run"]["duration_s"] * 1e9)
         progress = Progress(duration_ns, self.progress_stream)
         self.wall_start = time.monotonic()
@@ -517,6 +524,8 @@ class Run(Launcher):
                         log_key(self.run_id, ch), self._rx_handler(ch)))
                     subs.append(session.liveliness().declare_subscriber(
                         node_token_wildcard(self.run_id, ch), on_token, history=True))
+                if self.mcap is not None:  # before any process starts: nothing is missed
+                    subs += self.mcap.subscribe(session, self.run_id)
                 procs = processes(self.sc, self.run_id, self.endpoint)
                 for p in procs:
                     c = self._start_child(p, cfg_dir, log_dir)
@@ -570,6 +579,8 @@ class Run(Launcher):
             _restore_signal_handlers(prev_handlers)
             self.recorder.close()
             self.write_summary()
+            if self.mcap is not None:  # after the summary: it is attached to the file
+                self.mcap.close(run_dir=self.out)
             self.events.close()
             self.finished.set()
         return 0 if self.outcome == "finished" else 1

@@ -18,7 +18,7 @@ Sections::
                    [sail.fsw] behaviour, theta_deg, start_s ...,
                    [sail.sunsensor], [sail.actuator], [sail.clock], [sail.led], [sail.stereo]
                    device parameters
-    [outputs]      candump, telemetry, report
+    [outputs]      candump, telemetry, report, mcap, mcap_images
     [[fault]]      kind, bus, start_s, end_s, ...   (see hil.faults)
 """
 
@@ -211,6 +211,9 @@ SCHEMA: dict[str, Any] = {
         "candump": Field(bool, True),
         "telemetry": Field(bool, True),
         "report": Field(bool, True),
+        # one MCAP file of every stream (hil.recording), with the sensor images if asked
+        "mcap": Field(bool, False),
+        "mcap_images": Field(bool, False),
     },
     "fault": [FAULT_SCHEMA],
 }
