@@ -1,0 +1,207 @@
+"""The Sail Agent's layers on hand-made inputs, stepped by hand (no processes).
+
+Where a test needs the sail to really turn, the truth is envsim's: the attitude is turned
+by :func:`envsim.attitude.turn` and the sun fix is computed from it, so the agent's own
+conventions (frames, dead reckoning) are checked against the physics' independent ones.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+
+from envsim.attitude import attitude_from_theta, cone_angle_rad, facing_normal, turn
+from flightsw import ConfigError
+from flightsw.agent import (
+    AgentConfig,
+    AgentLayer,
+    AgentState,
+    Contact,
+    ContactKind,
+    SailAgent,
+    Senses,
+    SunFix,
+)
+from flightsw.behaviours import Turn
+
+NS = 1_000_000_000
+FACE = SunFix(0.0, 0.0, 1.0)  # the sun on the boresight: the sail faces it
+BEHIND = (0.0, 0.0, -1.0)  # body bearing straight behind a face-on sail: along +ŝ
+
+
+def at(t_s: float, contacts: tuple[Contact, ...] = (), sun: SunFix | None = FACE,
+       ok: bool = True) -> Senses:
+    return Senses(round(t_s * NS), sun, contacts, ok, "" if ok else "sun sensor")
+
+
+def sail(ident: int, r_m: float, bearing: tuple[float, float, float] = BEHIND) -> Contact:
+    return Contact(ident, ContactKind.SAIL, r_m, bearing)
+
+
+def ball(r_m: float) -> Contact:
+    return Contact(1000, ContactKind.BALL, r_m, BEHIND, 5.0)
+
+
+def fix_from(att: np.ndarray) -> SunFix | None:
+    """The sun sensor's reading for a body attitude in the local frame (60° field)."""
+    d = -att[0, :]  # the sun (−ŝ) in body axes
+    if d[2] < math.cos(math.radians(60.0)):
+        return None
+    return SunFix(math.degrees(math.atan(d[0] / d[2])), math.degrees(math.atan(d[1] / d[2])),
+                  1.0)
+
+
+@pytest.mark.parametrize("rule", ["closest", "knn"])
+def test_avoid_beats_attract(rule: str) -> None:
+    agent = SailAgent(AgentConfig(rule=rule), seed=1)
+    out = agent.step(at(0.0, (sail(1, 60.0), sail(2, 1500.0))))
+    assert out.layer is AgentLayer.AVOID and out.state is AgentState.GROUP
+    assert "#1 at 60 m" in out.reason
+
+
+def test_attract_picks_the_closest_sail_or_the_ball() -> None:
+    agent = SailAgent(AgentConfig(rule="closest"), seed=1)
+    out = agent.step(at(0.0, (sail(5, 3000.0), sail(3, 1200.0), ball(2000.0))))
+    assert out.layer is AgentLayer.ATTRACT and "closest #3 at 1200 m" in out.reason
+    out = SailAgent(AgentConfig(rule="closest")).step(
+        at(0.0, (sail(5, 3000.0), sail(3, 1200.0), ball(900.0))))
+    assert "closest #1000 at 900 m" in out.reason
+    # Outside the attraction sphere nothing attracts: explore.
+    far = SailAgent(AgentConfig(rule="closest")).step(at(0.0, (sail(3, 9000.0),)))
+    assert far.layer is AgentLayer.EXPLORE
+
+
+def test_knn_attracts_to_the_k_nearest_sails_not_the_ball() -> None:
+    agent = SailAgent(AgentConfig(rule="knn", k_neighbours=3), seed=1)
+    contacts = (sail(4, 4000.0), sail(2, 900.0), sail(7, 3000.0), sail(9, 1500.0),
+                ball(500.0))
+    out = agent.step(at(0.0, contacts))
+    assert out.layer is AgentLayer.ATTRACT
+    assert "attract #2,#9,#7 " in out.reason
+
+
+def _reward_run(rate_m_s: float) -> list[tuple[str, str]]:
+    # Edge-on since boot (the sun out of view): coast is reached at once, so the trial
+    # starts at the first step; the neighbour's range moves at rate_m_s.
+    agent = SailAgent(AgentConfig(rule="closest", eval_s=30.0), seed=4)
+    out = []
+    for t in range(40):
+        s = agent.step(at(float(t), (sail(1, 2000.0 + rate_m_s * t),), sun=None))
+        out.append((s.config, s.reason))
+    return out
+
+
+def test_reward_rule_keeps_a_configuration_that_reduces_the_range() -> None:
+    steps = _reward_run(-1.0)
+    assert all(cfg == "coast" for cfg, _ in steps)
+    kept = [re.search(r"kept coast: range (-?[\d.]+) m", why) for _, why in steps]
+    change = [float(m.group(1)) for m in kept if m]
+    # Judged over 30 s of a 1 m/s approach: about −30 m (the filter starts at rate 0).
+    assert len(change) == 1 and -31.0 < change[0] < -24.0, steps[-10:]
+
+
+def test_reward_rule_rechooses_one_that_does_not() -> None:
+    steps = _reward_run(+1.0)
+    changed = [i for i, (cfg, _) in enumerate(steps) if cfg != "coast"]
+    assert changed, "the configuration was never re-chosen"
+    assert "re-chose" in steps[changed[0]][1] and "with coast" in steps[changed[0]][1]
+    assert changed[0] >= 30  # only after a whole evaluation window
+
+
+def test_safe_goes_edge_on_by_dead_reckoning() -> None:
+    att = attitude_from_theta(math.radians(35.0))
+    agent = SailAgent(AgentConfig(step_deg=1.0), seed=1)
+    turns = []
+    for t in range(120):
+        s = agent.step(at(float(t), (sail(1, 500.0),), sun=fix_from(att), ok=False))
+        assert (s.layer, s.state, s.config) == (AgentLayer.SAFE, AgentState.SAFE, "coast")
+        assert "sun sensor lost" in s.reason
+        att = turn(att, int(s.turn), math.radians(1.0))
+        turns.append(s.turn)
+    # 55 one-degree turnings from θ = 35° to edge-on, the last 25 blind, then none.
+    assert math.degrees(float(cone_angle_rad(att[:, 2]))) == pytest.approx(90.0, abs=0.5)
+    assert sum(t is not Turn.NONE for t in turns) == 55
+    assert all(t is Turn.NONE for t in turns[60:])
+    # Health back: the mission state returns.
+    assert agent.step(at(121.0, (sail(1, 500.0),), sun=None)).state is AgentState.GROUP
+
+
+def test_servo_reaches_the_chosen_configuration_in_the_physics_frame() -> None:
+    att = attitude_from_theta(0.0)  # face-on: e2 along the ecliptic north
+    cfg = AgentConfig(explore_dwell_s=1.0, step_deg=1.0)
+    agent = SailAgent(cfg, seed=11, state=AgentState.EXPLORE)
+    chosen = None
+    for t in range(200):
+        s = agent.step(at(float(t), sun=fix_from(att)))
+        assert s.layer is AgentLayer.EXPLORE
+        if chosen is None and s.config not in ("coast", "face"):
+            chosen = s.config
+            agent.config = AgentConfig(explore_dwell_s=1e9, step_deg=1.0)  # hold it now
+        att = turn(att, int(s.turn), math.radians(1.0))
+    assert chosen is not None
+    target = next(c for c in cfg.configurations if c.name == chosen)
+    n_true = facing_normal(att[:, 2])  # (ŝ, t̂, ĥ) of the physics
+    miss = math.degrees(math.acos(min(1.0, float(np.dot(n_true, target.normal_s)))))
+    assert miss < 1.0, (chosen, n_true, target.normal_s)
+
+
+def test_self_destruct_only_attracts() -> None:
+    agent = SailAgent(AgentConfig(rule="knn"), seed=1, state=AgentState.SELF_DESTRUCT)
+    out = agent.step(at(0.0, (sail(1, 20.0), ball(300.0))))
+    assert out.layer is AgentLayer.ATTRACT and out.state is AgentState.SELF_DESTRUCT
+    assert "#1" in out.reason
+    lone = SailAgent(AgentConfig(), state=AgentState.SELF_DESTRUCT).step(at(0.0))
+    assert lone.layer is AgentLayer.ATTRACT and "nothing in view" in lone.reason
+    with pytest.raises(ConfigError, match="SAFE"):
+        agent.command(AgentState.SAFE)
+
+
+def test_at_most_one_turning_per_second() -> None:
+    agent = SailAgent(AgentConfig(), seed=1)
+    first = agent.step(at(0.0, ok=False))  # face-on, safe: it must turn to edge-on
+    second = agent.step(at(0.5, ok=False))
+    third = agent.step(at(1.0, ok=False))
+    assert first.turn is not Turn.NONE
+    assert second.turn is Turn.NONE and "rate limit" in second.reason
+    assert third.turn is not Turn.NONE
+
+
+def test_tracker_learns_range_rate_and_relative_velocity() -> None:
+    agent = SailAgent(AgentConfig(rule="knn"), seed=1)
+    rng = np.random.default_rng(5)
+    for t in range(300):
+        p = np.array([100.0 + 0.2 * t, 0.0, -1000.0 + 0.1 * t])  # body axes, face-on
+        r = float(np.linalg.norm(p))
+        b = tuple(float(v) for v in p / r)
+        agent.step(at(float(t), (Contact(3, ContactKind.SAIL, r * (1 + 0.0025 * rng.normal()),
+                                         (b[0], b[1], b[2])),)))
+    tr = agent.tracks[3]
+    true_rate = float(np.dot([0.2, 0.0, 0.1], p / r))
+    assert tr.rate_m_s == pytest.approx(true_rate, abs=0.02)
+    # Body (0.2, 0, 0.1) m/s in the sun frame of a face-on sail: x = −e3, y = −e1, z = e2.
+    assert tr.vel_s == pytest.approx((-0.1, -0.2, 0.0), abs=0.02)
+
+
+def test_knn_avoids_a_fast_approach_before_the_close_sphere() -> None:
+    agent = SailAgent(AgentConfig(rule="knn"), seed=1)
+    layers = []
+    for t in range(60):
+        layers.append(agent.step(at(float(t), (sail(1, 240.0 - 1.0 * t),))).layer)
+    first_avoid = layers.index(AgentLayer.AVOID)
+    assert 240.0 - first_avoid > 100.0  # it acted while still outside the close sphere
+
+
+def test_same_seed_same_decisions_and_bad_config_refused() -> None:
+    def run(seed: int) -> list[str]:
+        a = SailAgent(AgentConfig(rule="closest", eval_s=5.0), seed=seed)
+        return [a.step(at(float(t), (sail(1, 2000.0 + t),), sun=None)).config
+                for t in range(120)]
+
+    assert run(7) == run(7)
+    with pytest.raises(ConfigError, match="rule"):
+        AgentConfig(rule="nearest")
+    with pytest.raises(ConfigError, match="close_radius_m"):
+        AgentConfig(close_radius_m=9000.0)
