@@ -6,6 +6,24 @@ cycle) and, should the sensor fall silent, once per sail-clock second on the bea
 actuator always hears one ACT_TurnCmd per second. Every time it uses is sail time from the
 beacon: it never reads the wall clock, the bus timestamps or anything shared.
 
+With ``firefly`` on, it also runs the firefly link (:mod:`flightsw.firefly`): the sun
+sensor in SUN_AND_FLASH mode at the kernel's frame rate, each complete flash record into
+the kernel, then a poll; a poll on each beacon too. A transmission the kernel starts goes to
+the LED array whole, as LED_Sequence frames played on the LED's own clock (≤ 320 symbols
+each, the first replacing, the rest appended); an abort as the LED_Cmd OFF the kernel
+gives. It queues a broadcast hello carrying its id every ``firefly_hello_s`` (and, if
+``firefly_request_to`` is set, a service request to that sail), answers requests with its
+id and the number of sails in view, and reports the link each second in FSW_Link. The
+messages received are kept in ``link_rx`` (tests read them).
+
+The flight software knows only the beacon's time, and acts only when a frame comes: the
+beacon and the flash records (all within a few tens of ms of the beacon) are when it can
+start a transmission, so it is at most one beacon period later than the kernel asked for;
+the kernel's ``report_latency_ns`` (``firefly_latency_ms``) covers that (FireflyConfig).
+Each transmission begins with one dark symbol (``lead_symbols = 1``: the light must not
+begin on the lockstep world's frame boundary, FireflyConfig says why), and a sail's first
+message contends like any other (``contend_at_boot``): sails boot together on the bench.
+
 :func:`main` is the thin process around it: ``python -m flightsw --config FILE`` (or flags),
 opening its bus with ``can.Bus(interface=…, channel=…, **kwargs)``.
 """
@@ -30,14 +48,34 @@ from flightsw.drivers import (
     NS,
     ActuatorDriver,
     ClockDriver,
+    FlashRecord,
+    FlashRecordDriver,
     Health,
     HeartbeatMonitor,
     SunRecord,
     SunSensorDriver,
 )
+from flightsw.firefly import (
+    BROADCAST,
+    Firefly,
+    FireflyConfig,
+    LedMode,
+    LedSequence,
+    MacState,
+    Message,
+    MsgType,
+    Received,
+)
 from flightsw.icd import Codec
 
 BEHAVIOURS = ("hold-theta", "sun-track", "edge-on")
+FLASH_RATE_HZ = 10  # the sun sensor's flash frames for the firefly link (the kernel's 100 ms)
+LED_MAX_SYMBOLS = 320  # per LED_Sequence frame (ICD "LED sequences")
+HELLO_FIRST_NS = 2 * NS  # first hello after boot: the flash records have begun by then
+NEIGHBOUR_VIEW_NS = 600 * NS  # "in view": heard from within this much sail time
+LINK_RX_KEEP = 10_000
+MAC_STATE_CODE = {MacState.IDLE: 0, MacState.DEFER: 1, MacState.BACKOFF: 2, MacState.YIELD: 3,
+                  MacState.TRANSMIT: 4}
 
 
 @dataclass(frozen=True)
@@ -57,6 +95,13 @@ class Config:
     stereo_track: bool = False  # set the stereo rig tracking (a = b) at boot
     stereo_board_deg: float = 0.0  # … with its board turned this far about the sail normal
     stereo_board_m: float = 1.0  # … and this long
+    firefly: bool = False  # run the firefly link (flash records in, LED sequences out)
+    firefly_node_id: int = 1  # this sail's id on the link, 0 … 254 (the bench: index + 1)
+    firefly_hello_s: float = 120.0  # a broadcast hello every this many sail s (0: never)
+    firefly_request_to: int | None = None  # with each hello, a service request to this id
+    firefly_led_w_sr: float | None = None  # senders' calibrated intensity here, for ranges
+    firefly_latency_ms: float = 2000.0  # the kernel's report_latency (FireflyConfig)
+    firefly_seed: int = 0  # the back-off draws: seed × 1000 + node id
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
@@ -74,7 +119,29 @@ class Config:
             raise ConfigError(f"step_deg {cfg.step_deg}; expected 0 < step_deg ≤ 10")
         if "interface" not in cfg.bus or "channel" not in cfg.bus:
             raise ConfigError("bus needs 'interface' and 'channel' (python-can arguments)")
+        cfg._check_firefly()
         return cfg
+
+    def _check_firefly(self) -> None:
+        def bad(key: str, expected: str) -> ConfigError:
+            return ConfigError(f"{key} {getattr(self, key)!r}; expected {expected}")
+
+        if not isinstance(self.firefly_node_id, int) or not 0 <= self.firefly_node_id < BROADCAST:
+            raise bad("firefly_node_id", "an integer 0 … 254 (255 is broadcast)")
+        if not 0.0 <= self.firefly_hello_s <= 1e6 or 0.0 < self.firefly_hello_s < 1.0:
+            raise bad("firefly_hello_s", "0 (no hellos) or 1 … 1e6 s of sail time")
+        r = self.firefly_request_to
+        if r is not None and (not isinstance(r, int) or not 0 <= r < BROADCAST
+                              or r == self.firefly_node_id):
+            raise bad("firefly_request_to", "null or another sail's id, 0 … 254, not "
+                      f"this sail's own ({self.firefly_node_id})")
+        if self.firefly_led_w_sr is not None and not 0.0 < self.firefly_led_w_sr <= 1e5:
+            raise bad("firefly_led_w_sr", "null or a radiant intensity 0 < I ≤ 1e5 W/sr")
+        if not 0.0 <= self.firefly_latency_ms <= 60_000.0:
+            raise bad("firefly_latency_ms", "0 … 60000 ms (records' age plus the wait for a "
+                      "frame to act on; the bench needs 2000)")
+        if not isinstance(self.firefly_seed, int) or self.firefly_seed < 0:
+            raise bad("firefly_seed", "an integer ≥ 0")
 
 
 @dataclass(frozen=True)
@@ -104,8 +171,34 @@ class FlightSoftware:
         self.steps: list[StepLog] = []
         self.keep_steps = 0  # tests set this to keep a history
         self.mode = Mode.BOOT
-        self.flash_frames = 0  # flash records heard (the firefly link comes later)
-        self.flashes_seen = 0
+        self.flashes = FlashRecordDriver()
+        self.firefly: Firefly | None = None
+        if config.firefly:
+            self.firefly = Firefly(FireflyConfig(
+                node_id=config.firefly_node_id, frame_period_ns=NS // FLASH_RATE_HZ,
+                report_latency_ns=round(config.firefly_latency_ms * 1e6),
+                seed=config.firefly_seed * 1000 + config.firefly_node_id,
+                led_intensity_w_sr=config.firefly_led_w_sr, led_sequences=True,
+                lead_symbols=1, contend_at_boot=True),
+                responder=self._answer)
+        self.link_rx: list[tuple[int, Received]] = []  # (sail ns when decoded, message)
+        self.link_rx_count = 0  # all of them, also past what link_rx keeps
+        self.link_last: Message | None = None
+        self.link_state = MacState.IDLE
+        self.next_hello_ns: int | None = None
+        self.hellos = 0
+        self.led_sequences_sent = 0
+        self.led_offs_sent = 0
+
+    @property
+    def flash_frames(self) -> int:
+        """Complete flash records heard."""
+        return self.flashes.records
+
+    @property
+    def flashes_seen(self) -> int:
+        """Flashes in them."""
+        return self.flashes.flashes
 
     # -- the step ------------------------------------------------------------------------
     def _devices_ok(self, now: int | None) -> bool:
@@ -151,8 +244,8 @@ class FlightSoftware:
     def _boot_commands(self) -> list[can.Message]:
         """What the configuration asks for once the sail's clock is known."""
         out = []
-        if self.config.read_flashes:
-            out.append(self.codec.encode("SUN_ConfigCmd", Mode=2, FrameRate_Hz=10,
+        if self.config.read_flashes or self.config.firefly:
+            out.append(self.codec.encode("SUN_ConfigCmd", Mode=2, FrameRate_Hz=FLASH_RATE_HZ,
                                          FlashMinSnr_dB=10.0))
         if self.config.stereo_track:
             c = self.config
@@ -171,6 +264,94 @@ class FlightSoftware:
                                   Uptime_s=(now - self.boot_ns) // NS, CanTec=0,
                                   E2eErrorCount=min(255, self.codec.e2e_errors))]
 
+    # -- the firefly link ------------------------------------------------------------------
+    def _in_view(self, now: int | None) -> int:
+        if self.firefly is None or now is None:
+            return 0
+        return sum(1 for n in self.firefly.neighbours().values()
+                   if now - n.last_seen_ns <= NEIGHBOUR_VIEW_NS)
+
+    def _answer(self, request: Message) -> bytes:
+        """A service request's answer: this sail's id and how many sails it has in view."""
+        return bytes([self.config.firefly_node_id,
+                      min(255, self._in_view(self.clock.sail_time_ns))])
+
+    def _queue_traffic(self, now: int) -> None:
+        ff, c = self.firefly, self.config
+        assert ff is not None and self.boot_ns is not None
+        if c.firefly_hello_s <= 0.0:
+            return
+        if self.next_hello_ns is None:
+            self.next_hello_ns = self.boot_ns + HELLO_FIRST_NS
+        if now < self.next_hello_ns:
+            return
+        self.next_hello_ns += round(c.firefly_hello_s * NS)
+        me = c.firefly_node_id
+        ff.send(Message(me, BROADCAST, MsgType.DATA, bytes([me]), self.hellos & 3), now)
+        if c.firefly_request_to is not None:
+            ff.send(Message(me, c.firefly_request_to, MsgType.REQUEST, bytes([me]),
+                            self.hellos & 3), now)
+        self.hellos += 1
+
+    def _sequence_frames(self, seq: LedSequence) -> list[can.Message]:
+        out = []
+        for k, chunk in enumerate(seq.chunks(LED_MAX_SYMBOLS)):
+            msg = self.codec.encode("LED_Sequence", SymbolPeriod_us=seq.symbol_us,
+                                    Append=int(k > 0), Pattern=seq.pattern,
+                                    Intensity_pct=seq.intensity_pct, NSymbols=len(chunk))
+            word = sum(bit << i for i, bit in enumerate(chunk))
+            data = bytearray(msg.data)
+            data[8:48] = word.to_bytes(40, "little")
+            msg.data = data
+            out.append(msg)
+        self.led_sequences_sent += 1
+        return out
+
+    def _poll(self, now: int) -> list[can.Message]:
+        """Poll the kernel at sail time ``now``; the LED frames it asks for."""
+        ff = self.firefly
+        assert ff is not None
+        self.link_state = ff.poll(now)
+        out: list[can.Message] = []
+        while (seq := ff.next_led_sequence()) is not None:
+            out += self._sequence_frames(seq)
+        while (cmd := ff.next_led_command(now)) is not None:
+            if cmd.mode is LedMode.OFF:
+                self.led_offs_sent += 1
+            out.append(self.codec.encode("LED_Cmd", Mode=int(cmd.mode), Pattern=cmd.pattern,
+                                         Intensity_pct=cmd.intensity_pct,
+                                         Duration_us=cmd.duration_us))
+        return out
+
+    def _on_flash_record(self, rec: FlashRecord, now: int | None) -> list[can.Message]:
+        ff = self.firefly
+        if ff is None or now is None:
+            return []
+        ff.on_flash_frame(rec.frame_time_ns, rec.flashes, exposure_ns=rec.exposure_ns)
+        for r in ff.received():
+            self.link_rx_count += 1
+            self.link_last = r.msg
+            if len(self.link_rx) < LINK_RX_KEEP:
+                self.link_rx.append((now, r))
+        return self._poll(now)
+
+    def _link_report(self, now: int) -> list[can.Message]:
+        ff = self.firefly
+        assert ff is not None
+        last = self.link_last
+        dec = ff.decoder.counters
+        return [self.codec.encode(
+            "FSW_Link", MacState=MAC_STATE_CODE[self.link_state],
+            TxCompleted=min(255, ff.counters.completed),
+            TxAborted=min(255, ff.counters.aborted),
+            RxMessages=min(255, self.link_rx_count),
+            LastSource=last.src if last is not None else 255,
+            LastType=int(last.type) if last is not None else 3,
+            LastSeq=last.seq if last is not None else 0,
+            Neighbours=min(15, self._in_view(now)),
+            ChecksumFailures=min(15, dec.checksum_failures),
+            FramingErrors=min(15, dec.framing_errors))]
+
     # -- input ---------------------------------------------------------------------------
     def on_frame(self, msg: can.Message) -> list[can.Message]:
         """Consume one received frame; return the frames to send in answer."""
@@ -188,9 +369,14 @@ class FlightSoftware:
                 self.boot_ns = now
                 out += self._boot_commands()
             second = (now - self.boot_ns) // NS
+            if self.firefly is not None:
+                self._queue_traffic(now)
+                out += self._poll(now)
             if self.last_heartbeat_s != second:
                 self.last_heartbeat_s = second
                 out += self._heartbeat(now)
+                if self.firefly is not None:
+                    out += self._link_report(now)
             # The sensor fell silent (or never spoke): keep stepping on the beacon, once a
             # second, so the actuator still hears a command every second.
             last_heard = self.sun.last_good_ns if self.sun.last_good_ns is not None \
@@ -199,13 +385,16 @@ class FlightSoftware:
             if quiet and (self.last_step_ns is None or now - self.last_step_ns >= NS):
                 out += self._step(None)
             return out
-        if rx.name == "SUN_FlashFrame":
-            self.flash_frames += 1
-        elif rx.name == "SUN_Flash":
-            self.flashes_seen += 1
+        if rx.name in ("SUN_FlashFrame", "SUN_Flash"):
+            flash = self.flashes.on_rx(rx, now)
+            return self._on_flash_record(flash, now) if flash is not None else out
+        if self.firefly is not None and now is not None:
+            wake = self.firefly.next_wakeup_ns()
+            if wake is not None and now >= wake:
+                out += self._poll(now)
         record = self.sun.on_rx(rx, now)
         if record is not None:
-            return self._step(record)
+            return out + self._step(record)
         self.hb.on_rx(rx, now)
         self.act.on_rx(rx, now)
         return out

@@ -11,6 +11,7 @@ import enum
 import math
 from dataclasses import dataclass
 
+from flightsw.firefly import Flash
 from flightsw.icd import Rx
 
 NS = 1_000_000_000
@@ -160,6 +161,81 @@ class SunSensorDriver:
     def health(self, now_ns: int | None, since_ns: int | None = None) -> Health:
         """Fresh, stale or failed by the age of the last complete record."""
         return judge(self.last_good_ns, now_ns, self.CYCLE_NS, since_ns)
+
+
+@dataclass(frozen=True)
+class FlashRecord:
+    """One CCD flash frame: its mid-exposure sail time and exposure (ns), and the flashes."""
+
+    counter: int
+    frame_time_ns: int
+    exposure_ns: int
+    flashes: tuple[Flash, ...]
+
+
+class FlashRecordDriver:
+    """Assembles flash records: SUN_FlashFrame, then FlashCount × SUN_Flash with its Counter
+    and FlashIndex 0 … FlashCount − 1 (ICD "Multi-frame records").
+
+    A record missing a part is dropped and counted in ``dropped``: a new header before the
+    last one's flashes are all in, a flash with another Counter or out of order, or a
+    flash with no header. FrameTime_us (sail µs mod 2^32) is extended against the sail
+    time of the last beacon.
+    """
+
+    def __init__(self) -> None:
+        self._head: tuple[int, int, int, int] | None = None  # counter, count, t_ns, exp_ns
+        self._flashes: list[Flash] = []
+        self._orphan: int | None = None  # Counter of flashes whose header never came
+        self.records = 0
+        self.flashes = 0
+        self.dropped = 0
+        self.last: FlashRecord | None = None
+
+    def _complete(self) -> FlashRecord:
+        assert self._head is not None
+        counter, _, t_ns, exp_ns = self._head
+        rec = FlashRecord(counter, t_ns, exp_ns, tuple(self._flashes))
+        self._head, self._flashes = None, []
+        self.records += 1
+        self.flashes += len(rec.flashes)
+        self.last = rec
+        return rec
+
+    def _drop(self) -> None:
+        self.dropped += 1
+        self._head, self._flashes = None, []
+
+    def on_rx(self, rx: Rx, sail_time_ns: int | None) -> FlashRecord | None:
+        """Feed an accepted frame; returns a record when one completes. Before the first
+        beacon no record can be timed: headers are then dropped (and counted)."""
+        s = rx.signals
+        if rx.name == "SUN_FlashFrame":
+            if self._head is not None:
+                self._drop()
+            self._orphan = None
+            if sail_time_ns is None:
+                self.dropped += 1
+                return None
+            t_us = extend_us(int(s["FrameTime_us"]), sail_time_ns // 1000)
+            self._head = (int(s["Counter"]), int(s["FlashCount"]), t_us * 1000,
+                          int(s["Exposure_us"]) * 1000)
+            return self._complete() if self._head[1] == 0 else None
+        if rx.name != "SUN_Flash":
+            return None
+        if self._head is None:
+            if int(s["Counter"]) != self._orphan:  # a header lost: count its record once
+                self._orphan = int(s["Counter"])
+                self.dropped += 1
+            return None
+        counter, count, _, _ = self._head
+        if int(s["Counter"]) != counter or int(s["FlashIndex"]) != len(self._flashes):
+            self._drop()
+            self._orphan = int(s["Counter"])
+            return None
+        self._flashes.append(Flash(float(s["Alpha_deg"]), float(s["Beta_deg"]),
+                                   float(s["Irradiance_dBWm2"])))
+        return self._complete() if len(self._flashes) == count else None
 
 
 class HeartbeatMonitor:

@@ -12,6 +12,7 @@ received. The flight software (``flightsw.app``) calls, per flash record and per
     ff.send(Message(src=3, dst=7, type=MsgType.REQUEST, payload=b"pos?"))
     ff.poll(now_ns)                                         # each step / at next_wakeup_ns()
     cmd = ff.next_led_command(now_ns)   # LedCommand(t_ns, mode, duration_us) due now, or None
+    seq = ff.next_led_sequence()        # with led_sequences: a whole transmission, or None
     ff.received()                       # messages for this sail (and broadcasts), drained
     ff.neighbours()                     # id → bearing, calibrated irradiance, range, last seen
 
@@ -119,6 +120,7 @@ __all__ = [
     "FlashDecoder",
     "LedCommand",
     "LedMode",
+    "LedSequence",
     "MacState",
     "Message",
     "MsgType",
@@ -699,6 +701,26 @@ class LedCommand:
     intensity_pct: float = 100.0
 
 
+@dataclass(frozen=True, slots=True)
+class LedSequence:
+    """A whole transmission for the LED array to play on its own clock (LED_Sequence):
+    ``symbols`` (1 = lit) of ``symbol_us`` each from sail time ``t_ns``."""
+
+    t_ns: int
+    symbol_us: int
+    symbols: tuple[int, ...]
+    pattern: int = 0xFF
+    intensity_pct: float = 100.0
+
+    def chunks(self, max_symbols: int = 320) -> list[tuple[int, ...]]:
+        """The symbols cut into frames of at most ``max_symbols`` (the first replaces what
+        the array does, the others append to it)."""
+        if max_symbols < 1:
+            raise ValueError(f"LedSequence.chunks max_symbols = {max_symbols!r}: expected ≥ 1")
+        return [self.symbols[k:k + max_symbols]
+                for k in range(0, len(self.symbols), max_symbols)]
+
+
 @dataclass(frozen=True)
 class FireflyConfig:
     """Settings of one sail's firefly link (times in ns of the sail's own clock).
@@ -708,6 +730,31 @@ class FireflyConfig:
     a frame's exposure end to its record reaching this kernel (on the bench: the rest of the
     world's 1 s frame, then the sensor's 10 ms, then 2.5 ms per queued record);
     ``led_intensity_w_sr`` the senders' calibrated intensity towards this sail, for ranges.
+
+    Lockstep bench: a frame [t − 1 s, t)'s flash records reach the flight software just
+    after t, so a record is up to 1 s + 10 ms + 2.5 ms × FrameRate_Hz (+ bus time) old; and
+    the flight software, which acts only on frames and knows only the beacon's time, starts
+    what the kernel asks on the next beacon or record, up to one beacon period late, and
+    its light begins ``lead_symbols`` later. A slot (latency + 4 frames) must cover all of
+    them for a start in slot j to be seen before slot j + 1: 1 s + 1.035 s + 0.3 s + 0.1 s
+    ≤ latency + 0.4 s, so ``report_latency_ns`` = 2 s on the bench at 10 Hz.
+
+    ``led_sequences``: hand each transmission to the LED as one :class:`LedSequence`
+    (:meth:`Firefly.next_led_sequence`) instead of one PULSE per lit run; an abort then
+    always gives an OFF (an LED_Cmd cancels the rest of a sequence).
+
+    ``lead_symbols``: dark symbols before the preamble, so the light begins that long after
+    the kernel decides (the transmission's start is its first light; light from others in
+    the lead is a collision this sail loses). On the lockstep bench one is needed: the
+    world renders an exposure that straddles its 1 s frame boundary when the frame ends,
+    before the commands the flight software sends on that boundary's beacon are in, so a
+    first symbol begun there would lose its first partial frame, and the symbol clock the
+    receivers fit from the first edge would be a frame off.
+
+    ``contend_at_boot``: until it has seen light, a sail counts the channel busy up to its
+    first poll or frame, so its first message waits the contention offset and a drawn
+    back-off like any other (sails that boot together do not then all send at once);
+    without it the first message goes at once.
     """
 
     node_id: int
@@ -721,6 +768,9 @@ class FireflyConfig:
     led_intensity_w_sr: float | None = None
     led_pattern: int = 0xFF
     led_intensity_pct: float = 100.0
+    led_sequences: bool = False
+    lead_symbols: int = 0
+    contend_at_boot: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.node_id < BROADCAST:
@@ -736,6 +786,12 @@ class FireflyConfig:
                              f"{self.cw_max!r}: expected 1 ≤ cw_min ≤ cw_max")
         if self.report_latency_ns < 0:
             raise ValueError("FireflyConfig.report_latency_ns: expected ≥ 0")
+        if not 0 <= self.lead_symbols <= 16:
+            raise ValueError(f"FireflyConfig.lead_symbols = {self.lead_symbols!r}: "
+                             "expected 0 … 16")
+        if self.led_sequences and self.symbol_ns % 1000:
+            raise ValueError(f"FireflyConfig: symbol of {self.symbol_ns} ns with led_sequences"
+                             ": expected a whole number of µs (LED_Sequence SymbolPeriod_us)")
 
     @property
     def symbol_ns(self) -> int:
@@ -852,12 +908,14 @@ class Firefly:
         self._neighbours: dict[int, Neighbour] = {}
         self._tx: _Tx | None = None
         self._commands: deque[LedCommand] = deque()
+        self._sequences: deque[LedSequence] = deque()
         self._own_last_light = -(2**62)
         self._cw = config.cw_min
         self._backoff: int | None = None
         self._epoch: int | None = None
         self._yield_busy: int | None = None
         self._now = -(2**62)
+        self._listen_from = -(2**62)  # contend_at_boot: busy up to the first poll or frame
         self.sent: list[SentRecord] = []
         self.log: list[TxLog] = []
         self.state = MacState.IDLE
@@ -892,6 +950,8 @@ class Firefly:
         """One SUN_FlashFrame record with its SUN_Flash detections; returns every message
         decoded in it (for anyone), and acts on them."""
         exp = self.config.exposure_ns if exposure_ns is None else int(exposure_ns)
+        if self.config.contend_at_boot and self._listen_from == -(2**62):
+            self._listen_from = int(frame_time_ns) - exp // 2
         got = self.decoder.on_frame(frame_time_ns, exp, detections)
         for r in got:
             self._on_message(r)
@@ -927,7 +987,7 @@ class Firefly:
     # -- the protocol ----------------------------------------------------------------------
     def _busy_until(self) -> int:
         """The last light anyone is known to have made (this sail's included)."""
-        return max(self.decoder.last_light_end_ns, self._own_last_light)
+        return max(self.decoder.last_light_end_ns, self._own_last_light, self._listen_from)
 
     def _check_collision(self) -> None:
         tx = self._tx
@@ -948,6 +1008,11 @@ class Firefly:
         now = self._now
         lit_now = any(t <= now < t + d for t, d in tx.intervals)
         self._commands.clear()
+        if self.config.led_sequences:
+            # Handed to the array: it may still be playing, and an LED_Cmd OFF cancels the
+            # rest; never handed: nothing was lit, nothing to cancel.
+            lit_now = not self._sequences
+            self._sequences.clear()
         if lit_now:
             self._commands.append(LedCommand(now, LedMode.OFF, 0, self.config.led_pattern))
             self._own_last_light = now
@@ -967,15 +1032,21 @@ class Firefly:
 
     def _start(self, rec: SentRecord, now: int, answer: bool) -> None:
         cfg = self.config
-        symbols = encode_symbols(rec.msg)
+        symbols = (0,) * cfg.lead_symbols + encode_symbols(rec.msg)
         intervals = on_intervals(symbols, now, cfg.symbol_ns)
+        first = now + cfg.lead_symbols * cfg.symbol_ns
         end = now + len(symbols) * cfg.symbol_ns
-        self._tx = _Tx(rec.msg, rec, now, end, intervals, answer)
-        self.log.append(TxLog(rec.msg, now, end, answer))
-        rec.attempts.append(now)
-        self._commands = deque(
-            LedCommand(t, LedMode.PULSE, d // 1000, cfg.led_pattern, cfg.led_intensity_pct)
-            for t, d in intervals)
+        self._tx = _Tx(rec.msg, rec, first, end, intervals, answer)
+        self.log.append(TxLog(rec.msg, first, end, answer))
+        rec.attempts.append(first)
+        if cfg.led_sequences:
+            self._commands = deque()
+            self._sequences.append(LedSequence(now, cfg.symbol_ns // 1000, symbols,
+                                               cfg.led_pattern, cfg.led_intensity_pct))
+        else:
+            self._commands = deque(
+                LedCommand(t, LedMode.PULSE, d // 1000, cfg.led_pattern, cfg.led_intensity_pct)
+                for t, d in intervals)
         self._own_last_light = max(self._own_last_light, end)
         self.counters.transmissions += 1
         if answer:
@@ -986,6 +1057,8 @@ class Firefly:
         """Advance the protocol to sail time ``now_ns``; returns what it is doing."""
         self._now = now = int(now_ns)
         cfg = self.config
+        if cfg.contend_at_boot and self._listen_from == -(2**62):
+            self._listen_from = now
         tx = self._tx
         if tx is not None:
             if now < tx.end_ns:
@@ -1067,6 +1140,11 @@ class Firefly:
         if self._commands and self._commands[0].t_ns <= now_ns:
             return self._commands.popleft()
         return None
+
+    def next_led_sequence(self) -> LedSequence | None:
+        """With ``led_sequences``: the transmission just started, to hand to the LED array
+        whole (oldest first), or None."""
+        return self._sequences.popleft() if self._sequences else None
 
     def led_schedule(self, now_ns: int) -> list[tuple[int, int]]:
         """The lit intervals (start, duration) of the current transmission from ``now_ns``

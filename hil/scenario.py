@@ -143,6 +143,13 @@ FSW_SCHEMA: dict[str, Any] = {
     "stereo_board_deg": _f(FLOAT, 0.0, -180.0, 180.0, unit="deg, the rig's board about the "
                                                            "sail normal, set at boot"),
     "stereo_board_m": _f(FLOAT, 1.0, 0.1, 20.0, unit="m, the rig's baseline, set at boot"),
+    "firefly": Field(bool, False),
+    "firefly_hello_s": Field(FLOAT, 120.0, False, lambda v: v == 0 or 1.0 <= v <= 1e6,
+                             "0 (no hellos) or 1 … 1e6 s of sail time between hellos"),
+    "firefly_request_to": _f(int, 0, 0, 254, unit="the firefly id (sail index + 1) to send "
+                                                  "a service request with each hello; 0 none"),
+    "firefly_led_w_sr": _f(FLOAT, 0.0, 0.0, 1e5, unit="W/sr, the senders' calibrated LED "
+                                                      "intensity, for ranges; 0 unknown"),
 }
 SAIL_SCHEMA: dict[str, Any] = {
     "name": _name(),
@@ -300,6 +307,15 @@ def _cross_checks(source: str, sc: dict[str, Any]) -> None:
             raise ScenarioError(source, f"sail[{i}].fsw.stereo_track",
                                 f"true, but the sail's devices are {sail['devices']}; "
                                 "expected 'stereo' among them")
+        if fsw["firefly"] and not {"sunsensor", "led", "clock"} <= set(sail["devices"]):
+            raise ScenarioError(source, f"sail[{i}].fsw.firefly",
+                                f"true, but the sail's devices are {sail['devices']}; "
+                                "expected 'sunsensor', 'led' and 'clock' among them")
+        if fsw["firefly_request_to"] not in (0, *range(1, len(sc["sail"]) + 1)) or \
+                fsw["firefly_request_to"] == i + 1:
+            raise ScenarioError(source, f"sail[{i}].fsw.firefly_request_to",
+                                f"got {fsw['firefly_request_to']}; expected 0 (none) or "
+                                f"another sail's index + 1 (1 … {len(sc['sail'])}, not {i + 1})")
         if fsw["read_flashes"] and "sunsensor" not in sail["devices"]:
             raise ScenarioError(source, f"sail[{i}].fsw.read_flashes",
                                 f"true, but the sail's devices are {sail['devices']}; "

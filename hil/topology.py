@@ -17,7 +17,7 @@ NS = 1_000_000_000
 # What each device listens to (NMT, its own commands, the clock its own sync's echo): a
 # device never wakes for the rest of its bus's traffic.
 DEVICE_RX_IDS = {"sunsensor": (0x000, 0x0C0), "actuator": (0x000, 0x0B0),
-                 "clock": (0x000, 0x010), "led": (0x000, 0x0D0, 0x701),
+                 "clock": (0x000, 0x010), "led": (0x000, 0x0D0, 0x550, 0x701),
                  "shutter": (0x000, 0x0F0, 0x570, 0x571, 0x701),
                  "stereo": (0x000, 0x0E0, 0x0E1, 0x701)}
 
@@ -114,6 +114,12 @@ def fsw_config(sc: Scenario, sail: dict[str, Any], run: str, endpoint: str) -> d
         "stereo_track": f["stereo_track"],
         "stereo_board_deg": f["stereo_board_deg"],
         "stereo_board_m": f["stereo_board_m"],
+        "firefly": f["firefly"],
+        "firefly_node_id": sc.sails.index(sail) + 1,
+        "firefly_hello_s": f["firefly_hello_s"],
+        "firefly_request_to": f["firefly_request_to"] or None,
+        "firefly_led_w_sr": f["firefly_led_w_sr"] or None,
+        "firefly_seed": int(sc.data["run"]["seed"]),
     }
 
 

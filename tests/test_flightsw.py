@@ -6,6 +6,10 @@ implementation of the ICD is checked against the other side's.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+from typing import Any
+
 import can
 import pytest
 
@@ -13,6 +17,8 @@ from devices.icd import dbc_path, encode_with_crc, load_database
 from flightsw import ConfigError
 from flightsw.app import Config, FlightSoftware
 from flightsw.behaviours import Layer, Mode, Turn
+from flightsw.drivers import FlashRecord, FlashRecordDriver
+from flightsw.firefly import BROADCAST, LedSequence, Message, MsgType, encode_symbols
 from flightsw.icd import Codec, RxStatus, crc8
 
 DB = load_database()
@@ -202,3 +208,181 @@ def test_bad_config_is_refused_with_the_key() -> None:
         Config.from_dict({"dbc": "x", "thetaa": 1})
     with pytest.raises(ConfigError, match="cannot load the DBC"):
         FlightSoftware(Config(dbc="/nonexistent.dbc"))
+
+
+# ---- the firefly link (flash records in, LED sequences out) ----------------------------
+
+
+FRAME_NS = 100_000_000  # 10 Hz flash frames
+EXPOSURE_US = 65_535
+LIT_DBW = -68.0  # a whole exposure of another sail's LEDs at a few km
+
+
+def flash_record(sail: Sail, frame_start_ns: int, flashes: list[tuple[float, float, float]],
+                 exposure_us: int = EXPOSURE_US) -> list[can.Message]:
+    """SUN_FlashFrame + one SUN_Flash per (α, β, dBW/m²), FrameTime at mid-exposure."""
+    mid_us = (frame_start_ns // 1000 + exposure_us // 2) % 2**32
+    head = sail.frame("SUN_FlashFrame", FlashCount=len(flashes), FrameTime_us=mid_us,
+                      Exposure_us=exposure_us)
+    c = sail.counter["SUN_FlashFrame"]
+    return [head] + [sail.frame("SUN_Flash", counter=c, FlashIndex=i, Alpha_deg=a, Beta_deg=b,
+                                Irradiance_dBWm2=e) for i, (a, b, e) in enumerate(flashes)]
+
+
+def make_link(**kw: object) -> FlightSoftware:
+    cfg = {"dbc": str(dbc_path()), "behaviour": "edge-on", "firefly": True, **kw}
+    return FlightSoftware(Config.from_dict(cfg))
+
+
+def lit_share(intervals: list[tuple[int, int]], s: int, e: int) -> float:
+    return sum(max(0, min(e, b) - max(s, a)) for a, b in intervals) / (e - s)
+
+
+def link_second(sail: Sail, fsw: FlightSoftware, t_ns: int,
+                light: Sequence[tuple[float, list[tuple[int, int]]]] = ()) -> list[can.Message]:
+    """One bench second as the flight software sees it: the beacon at ``t_ns`` (sail time),
+    then the ten flash records of the second before it; ``light`` lists (α, lit intervals)
+    of other sails' LEDs."""
+    out = feed(fsw, sail.beacon(t_ns))
+    for k in range(10):
+        s = t_ns - NS + k * FRAME_NS
+        e = s + EXPOSURE_US * 1000
+        fl = [(alpha, 0.0, LIT_DBW + 10 * math.log10(f)) for alpha, ivs in light
+              if (f := lit_share(ivs, s, e)) > 0.02]
+        out += feed(fsw, flash_record(sail, s, fl))
+    return out
+
+
+def sequences(out: list[can.Message]) -> list[dict[str, Any]]:
+    """LED_Sequence frames: header signals, and the 320 symbols as one int (bit k)."""
+    m_seq = load_database().get_message_by_name("LED_Sequence")
+    got: list[dict[str, Any]] = []
+    for m in out:
+        if m.arbitration_id == 0x550:
+            head = m_seq.decode(bytes(m.data[:8]) + bytes(40), decode_choices=False)
+            assert isinstance(head, dict)
+            got.append({**head, "bits": int.from_bytes(bytes(m.data[8:48]), "little")})
+    return got
+
+
+def link_report(out: list[can.Message]) -> dict[str, Any]:
+    (m,) = [m for m in out if m.arbitration_id == 0x411]
+    rx = Codec(dbc_path()).decode(m)
+    assert rx.ok
+    return rx.signals
+
+
+def test_flash_records_are_assembled_and_incomplete_ones_dropped() -> None:
+    drv, sail, codec = FlashRecordDriver(), Sail(), Codec(dbc_path())
+    now = 4_294_967_296_000 + 500_000_000  # sail time just past a 2^32 µs wrap
+
+    def rx(frames: list[can.Message]) -> list[FlashRecord]:
+        got = [drv.on_rx(codec.decode(f), now) for f in frames]
+        return [g for g in got if g is not None]
+
+    before_wrap = now - 700_000_000  # FrameTime_us wraps between this frame and the beacon
+    (rec,) = rx(flash_record(sail, before_wrap, [(-45.0, 0.0, -68.0), (10.0, 2.0, -70.0)]))
+    assert rec.frame_time_ns == (before_wrap // 1000 + EXPOSURE_US // 2) * 1000
+    assert rec.exposure_ns == EXPOSURE_US * 1000
+    assert [f.alpha_deg for f in rec.flashes] == [-45.0, 10.0]
+    # A header whose second flash never came, then a complete empty record.
+    part = flash_record(sail, now - 600_000_000, [(-45.0, 0.0, -68.0), (1.0, 0.0, -68.0)])
+    assert rx(part[:2]) == []
+    assert len(rx(flash_record(sail, now - 500_000_000, []))) == 1 and drv.dropped == 1
+    # Flashes of a lost header: one record dropped, however many flashes it had.
+    part = flash_record(sail, now - 400_000_000, [(-45.0, 0.0, -68.0), (1.0, 0.0, -68.0)])
+    assert rx(part[1:]) == [] and drv.dropped == 2
+    # A flash out of order (index 1 before 0).
+    part = flash_record(sail, now - 300_000_000, [(-45.0, 0.0, -68.0), (1.0, 0.0, -68.0)])
+    assert rx([part[0], part[2], part[1]]) == [] and drv.dropped == 3
+    assert drv.records == 2 and drv.flashes == 2
+
+
+def test_firefly_config_is_checked_with_the_key() -> None:
+    for key, value in (("firefly_node_id", 255), ("firefly_hello_s", 0.5),
+                       ("firefly_request_to", 1), ("firefly_led_w_sr", -1.0),
+                       ("firefly_latency_ms", -1.0), ("firefly_seed", -3)):
+        with pytest.raises(ConfigError, match=key):
+            Config.from_dict({"dbc": "x", "firefly": True, key: value})
+
+
+def test_boot_sets_flash_mode_then_a_hello_goes_out_as_one_led_sequence() -> None:
+    fsw, sail = make_link(firefly_node_id=4, firefly_hello_s=100.0), Sail()
+    t0 = 5000 * NS
+    out = link_second(sail, fsw, t0)
+    (cfg,) = [Codec(dbc_path()).decode(m).signals for m in out if m.arbitration_id == 0x0C0]
+    assert cfg["Mode"] == 2 and cfg["FrameRate_Hz"] == 10
+    sent, reports = [], []
+    for s in range(1, 45):
+        out = link_second(sail, fsw, t0 + s * NS)
+        sent += [(s, q) for q in sequences(out)]
+        reports.append((s, link_report(out)))
+    # Sails that boot together must not all send at once: the first message waits the
+    # contention offset (4.7 s) after the first poll (the boot beacon), then its drawn
+    # back-off slots.
+    ((s_tx, seq),) = sent
+    assert s_tx >= 4.7
+    want = (0, *encode_symbols(Message(4, BROADCAST, MsgType.DATA, bytes([4]))))
+    assert seq["Append"] == 0 and seq["SymbolPeriod_us"] == 300_000
+    assert seq["NSymbols"] == len(want)
+    assert [(seq["bits"] >> k) & 1 for k in range(len(want))] == list(want)
+    # It ends len × 0.3 s later: from then on the link report counts it sent.
+    end_s = s_tx + 0.3 * len(want)
+    assert end_s < 44
+    assert all(r["TxCompleted"] == int(s >= end_s) for s, r in reports), end_s
+    assert {r["MacState"] for s, r in reports if s_tx <= s < end_s} == {4}  # TRANSMIT
+
+
+def test_chunks_of_320_symbols_the_rest_appended() -> None:
+    fsw = make_link()
+    symbols = tuple((k * 7 + k // 3) % 2 for k in range(700))
+    frames = fsw._sequence_frames(LedSequence(0, 300_000, symbols))
+    seqs = sequences(frames)
+    assert [(q["Append"], q["NSymbols"]) for q in seqs] == [(0, 320), (1, 320), (1, 60)]
+    got = [(q["bits"] >> k) & 1 for q in seqs for k in range(int(q["NSymbols"]))]
+    assert tuple(got) == symbols and all(f.is_fd and len(f.data) == 48 for f in frames)
+
+
+def test_a_message_in_the_light_is_received_and_reported() -> None:
+    fsw, sail = make_link(firefly_hello_s=0.0, firefly_led_w_sr=4.0), Sail()
+    t0 = 700 * NS
+    msg = Message(2, BROADCAST, MsgType.DATA, b"\x02", seq=1)
+    symbols = encode_symbols(msg)
+    start = t0 + 5 * NS + 50_000_000
+    ivs = [(start + k * 300_000_000, start + (k + 1) * 300_000_000)
+           for k, b in enumerate(symbols) if b]
+    reports = []
+    for s in range(0, 35):
+        out = link_second(sail, fsw, t0 + s * NS, [(-45.0, ivs)])
+        reports.append(link_report(out))
+    assert [(r.msg, r.alpha_deg) for _, r in fsw.link_rx] == [(msg, pytest.approx(-45.0))]
+    last = reports[-1]
+    assert (last["RxMessages"], last["LastSource"], last["LastType"], last["LastSeq"],
+            last["Neighbours"], last["ChecksumFailures"], last["FramingErrors"]) == (
+        1, 2, 0, 1, 1, 0, 0)
+    assert reports[0]["LastSource"] == 255 and reports[0]["LastType"] == 3  # none yet
+    # The range from the calibrated intensity: sqrt(4 W/sr / E).
+    assert fsw.firefly is not None
+    nb = fsw.firefly.neighbours()[2]
+    assert nb.range_m == pytest.approx(math.sqrt(4.0 / 10 ** (LIT_DBW / 10)), rel=0.05)
+
+
+def test_light_that_began_first_aborts_the_sequence_with_led_off() -> None:
+    fsw, sail = make_link(firefly_hello_s=100.0, firefly_node_id=1), Sail()
+    t0 = 900 * NS
+    s_tx = None
+    for s in range(0, 40):
+        out = link_second(sail, fsw, t0 + s * NS)
+        if sequences(out):
+            s_tx = s
+            break
+    assert s_tx is not None
+    # Another sail lit at the same beacon: its light began before this sail's first
+    # symbol (the dark lead), so this one lost and stops its LEDs.
+    other = [(t0 + s_tx * NS + 2_000_000, t0 + (s_tx + 5) * NS)]
+    out = link_second(sail, fsw, t0 + (s_tx + 1) * NS, [(30.0, other)])
+    offs = [Codec(dbc_path()).decode(m).signals for m in out if m.arbitration_id == 0x0D0]
+    assert [o["Mode"] for o in offs] == [0]
+    out = link_second(sail, fsw, t0 + (s_tx + 2) * NS, [(30.0, other)])
+    rep = link_report(out)
+    assert (rep["TxAborted"], rep["TxCompleted"]) == (1, 0)
