@@ -39,6 +39,7 @@ import can
 
 from devices.actuator import ActuatorDevice
 from devices.clock import ClockDevice
+from devices.fault_hooks import FaultSet, FaultSpec
 from devices.led import LedDevice
 from devices.node import NS, DeviceNode, Out, SailClockModel
 from devices.shutter import ShutterDatasheet, ShutterDevice
@@ -108,9 +109,49 @@ class DeviceProcess:
         # elsewhere (realtime, SocketCAN) it is not sim time, so use the last tick's.
         self.lockstep = getattr(getattr(bus, "mode", None), "name", "") == "LOCKSTEP"
         self.last_tick_ns = 0
+        # Faults this device applies to itself (declared in the config, or injected on its
+        # control key): see devices.fault_hooks.
+        self.faults = FaultSet(self.logic.db, [FaultSpec.from_json(d)
+                                               for d in cfg.get("faults", [])])
+        self.fault_transitions = 0
+
+    def add_fault(self, payload: bytes) -> None:
+        """A fault from the control key (raises ValueError if malformed)."""
+        with self.lock:
+            self.faults.add_json(payload)
+
+    def advance_faults(self, sim_ns: int) -> None:
+        """Apply the state changes of faults that began or ended by ``sim_ns`` (call with
+        the lock held, before the logic handles the event at ``sim_ns``)."""
+        if not self.faults.specs:
+            return
+        for spec, began in self.faults.transitions(sim_ns):
+            self.fault_transitions += 1
+            t = spec.start_ns if began else (spec.end_ns or sim_ns)
+            logic: Any = self.logic
+            if spec.kind == "reboot" and not began:
+                logic.boot(t)  # back from a fresh boot: counters, configuration
+                if isinstance(logic, ActuatorDevice):
+                    logic.last_valid_ns = t
+            elif spec.kind in ("clock_step", "clock_drift") and isinstance(logic, ClockDevice):
+                c = logic.clock
+                drift = c.drift_ppm
+                if spec.kind == "clock_drift":
+                    drift = spec.param("drift_ppm", 0.0) if began else self._base_drift()
+                step = int(spec.param("step_ns", 0)) if spec.kind == "clock_step" and began \
+                    else 0
+                # continuous sail time at t (plus the step), then the new rate
+                now_sail = c.sail_ns(t) + step
+                logic.clock = SailClockModel(now_sail - t - round(t * drift * 1e-6), drift)
+            elif spec.kind == "led_out" and began and isinstance(logic, LedDevice):
+                self.send(self._outs(logic.fail(int(spec.param("mask", 1)), t)))
+
+    def _base_drift(self) -> float:
+        return float(self.cfg.get("clock_drift_ppm", 0.0))
 
     def send(self, outs: list[Out]) -> None:
         """Send frames, each at its scheduled bus time where the bus supports it."""
+        outs = self.faults.filter(outs, self.last_tick_ns)
         for o in outs:
             if o.at_ns is not None:
                 o.msg.timestamp = o.at_ns / NS
@@ -148,6 +189,7 @@ class DeviceProcess:
         """A world frame starts (clock and actuator)."""
         with self.lock:
             self.last_tick_ns = sim_ns
+            self.advance_faults(sim_ns)
             logic = self.logic
             if isinstance(logic, ClockDevice | ActuatorDevice):
                 self.send(logic.on_tick(sim_ns, self.frame_ns))
@@ -187,6 +229,7 @@ class DeviceProcess:
         self.catch_up(sim_ns)
         with self.lock:
             self.last_tick_ns = max(self.last_tick_ns, sim_ns)
+            self.advance_faults(sim_ns)
             logic: Any = self.logic
             if not isinstance(logic, SunSensorDevice):
                 self.send(self._outs(logic.on_tick(sim_ns, self.frame_ns)))
@@ -194,7 +237,7 @@ class DeviceProcess:
                 self.pending.extend(logic.take_effects())
             if self.publish_effect is not None:
                 for effect in self.pending:
-                    self.publish_effect(effect)
+                    self.publish_effect(self.faults.emission(effect))
             self.pending.clear()
             if self.publish_done is not None:
                 self.publish_done(sim_ns)
@@ -240,8 +283,11 @@ class DeviceProcess:
         """A sun-sensor exposure arrives (sun sensor)."""
         with self.lock:
             self.last_tick_ns = max(self.last_tick_ns, img.sim_time_ns)
+            self.advance_faults(img.sim_time_ns)
             logic = self.logic
-            if isinstance(logic, SunSensorDevice):
+            if img.width == 0 or img.height == 0:
+                pass  # the exposure was lost on its way (an image fault): nothing to report
+            elif isinstance(logic, SunSensorDevice):
                 self.send(logic.on_image(img.sim_time_ns, img.image(), img.roi_x0, img.roi_y0,
                                          img.exposure_ns, self.frame_ns))
             self.promise(img.sim_time_ns + self.frame_ns)
@@ -250,11 +296,12 @@ class DeviceProcess:
         """A frame from the bus."""
         with self.lock:
             sim_ns = round(msg.timestamp * NS) if self.lockstep else self.last_tick_ns
+            self.advance_faults(sim_ns)
             logic = self.logic
             if isinstance(logic, ActuatorDevice):
                 outs, act = logic.on_frame(msg, sim_ns)
                 if act is not None and self.publish_actuation is not None:
-                    self.publish_actuation(*act)
+                    self.publish_actuation(*self.faults.actuation(act))
             else:
                 outs = self._outs(logic.on_frame(msg, sim_ns))  # type: ignore[attr-defined]
             self.send(outs)
@@ -398,6 +445,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if kind == "sunsensor":
             subs.append(session.declare_subscriber(key(run, "sense", sail, "sunsensor"),
                                                    of_payload(on_sense)))
+
+        def on_fault(payload: bytes) -> None:
+            try:
+                dev.add_fault(payload)
+            except ValueError:
+                dev.malformed += 1
+
+        # Faults injected during the run (hil.faults), applied at their sim time.
+        subs.append(session.declare_subscriber(key(run, "ctl", "fault", sail, kind),
+                                               of_payload(on_fault)))
         dev.warm_up()  # load compiled kernels now, not in the first frame
         token = session.liveliness().declare_token(key(run, "proc", cfg["name"]))
         while not stop.is_set():
@@ -426,5 +483,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # One line for the bench's summary: what this device refused, by kind.
     print("STATS " + json.dumps({"malformed_payloads": dev.malformed,
                                  "e2e_errors": dev.logic.e2e_errors,
-                                 "rejected": dev.logic.rejected}), flush=True)
+                                 "rejected": dev.logic.rejected,
+                                 "fault_frames_dropped": dev.faults.dropped,
+                                 "fault_frames_edited": dev.faults.edited}), flush=True)
     return 0

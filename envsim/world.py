@@ -58,6 +58,7 @@ from envsim.sim import NS_PER_S, Simulation
 
 IRRADIANCE_1AU_W_M2 = 1361.0
 STATUS_PERIOD_S = 0.1  # wall seconds between progress statuses
+HOLD_LIMIT_S = 120.0  # a hold the bench never releases ends after this (wall) and is counted
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,8 @@ class WorldConfig:
     run: str = "dev"
     endpoint: str = ""
     flash_link: bool = False  # some sail carries LEDs: the sun sensors read flashes
+    # faults of the sun sensors' pictures (the bench's JSON, each with its "sail")
+    image_faults: tuple[dict[str, Any], ...] = ()
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WorldConfig:
@@ -109,7 +112,47 @@ class WorldConfig:
         d["sails"] = tuple(SailSpec(**{**s, "devices": tuple(s.get("devices", ()))})
                            for s in d["sails"])
         d["balls"] = tuple(BallSpec(**b) for b in d.get("balls", ()))
+        d["image_faults"] = tuple(d.get("image_faults", ()))
         return cls(**d)
+
+
+IMAGE_FAULT_KINDS = ("dead_pixels", "hot_pixels", "stray_light", "saturation", "blur",
+                     "dropped_frame")
+
+
+def image_fault(image: np.ndarray, kind: str, params: dict[str, Any], seed: int,
+                sim_ns: int, full_dn: int) -> np.ndarray | None:
+    """One fault applied to a sun-sensor ROI (uint16 DN); None when the frame is lost.
+
+    Pure: the pixels a dead/hot fault hits depend on ``seed`` alone (a defect stays where
+    it is), a dropped frame's draw on ``seed`` and ``sim_ns``.
+    """
+    h, w = image.shape
+    out = image.astype(np.int64)
+    if kind in ("dead_pixels", "hot_pixels"):
+        n = min(int(params.get("pixels", 1)), h * w)
+        idx = np.random.default_rng([seed, 7]).choice(h * w, size=n, replace=False)
+        level = 0 if kind == "dead_pixels" else int(params.get("level_dn") or full_dn)
+        out.reshape(-1)[idx] = level
+    elif kind == "stray_light":
+        # a glint: level_dn at one corner, falling off linearly across the ROI
+        ramp = (np.add.outer(np.arange(h), np.arange(w)) / max(1, h + w - 2))
+        out += np.round(int(params.get("level_dn", 0)) * (1.0 - ramp)).astype(np.int64)
+    elif kind == "saturation":
+        level = int(params.get("level_dn") or full_dn)
+        out = np.where(out > np.median(out) + 8, level, out)
+    elif kind == "blur":
+        r = int(params.get("radius_px", 1))
+        k = 2 * r + 1
+        pad = np.pad(out, r, mode="edge")
+        c = np.cumsum(np.cumsum(pad, axis=0), axis=1)
+        c = np.pad(c, ((1, 0), (1, 0)))
+        out = (c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]) // (k * k)
+    elif kind == "dropped_frame":
+        draw = np.random.default_rng([seed, 11, sim_ns]).random()
+        if draw < float(params.get("probability", 1.0)):
+            return None
+    return np.clip(out, 0, full_dn).astype(image.dtype)
 
 
 def _on_circle(sim: Simulation, r_au: float, phase_deg: float) -> tuple[np.ndarray, np.ndarray]:
@@ -158,6 +201,35 @@ class World:
         self.rig_state: list[StereoRigState | None] = [None] * n
         self.stereo_rngs = [np.random.default_rng([cfg.seed, i, 2]) for i in range(n)]
         self.stereo_pairs = [0] * n
+        self.image_faults: list[dict[str, Any]] = [dict(f) for f in cfg.image_faults]
+        self.images_faulted = 0
+
+    def add_image_fault(self, sail: str, payload: bytes) -> bool:
+        """A fault of sail's sun-sensor picture (the bench's JSON); False if malformed."""
+        try:
+            d = json.loads(payload)
+        except (ValueError, UnicodeDecodeError):
+            return False
+        if (not isinstance(d, dict) or d.get("kind") not in IMAGE_FAULT_KINDS
+                or not isinstance(d.get("start_ns"), int) or sail not in self.names):
+            return False
+        self.image_faults.append({**d, "sail": sail})
+        return True
+
+    def _faulted(self, i: int, image: np.ndarray) -> np.ndarray | None:
+        t, name = self.t_ns, self.cfg.sails[i].name
+        full = 2 ** int(getattr(self.sun_params[i], "bit_depth", 12) or 12) - 1
+        for f in self.image_faults:
+            end = f.get("end_ns")
+            if f.get("sail") != name or not (f["start_ns"] <= t and (end is None or t < end)):
+                continue
+            seed = int(f.get("seed", 0)) * 1000 + int(f.get("id", 0))
+            got = image_fault(image, f["kind"], dict(f.get("params", {})), seed, t, full)
+            self.images_faulted += 1
+            if got is None:
+                return None
+            image = got
+        return image
 
     @property
     def t_ns(self) -> int:
@@ -198,6 +270,11 @@ class World:
         frame, truth = render_sun_sensor(self.sun_direction_sensor(i), self.irradiance_w_m2(i),
                                          sun_angular_radius_rad(r_au), params, self.rngs[i])
         img = np.ascontiguousarray(frame.image, dtype="<u2")
+        if self.image_faults:
+            faulted = self._faulted(i, img)
+            # a lost exposure travels as an empty ROI: the sensor still answers the frame
+            img = (np.zeros((0, 0), dtype="<u2") if faulted is None
+                   else np.ascontiguousarray(faulted, dtype="<u2"))
         msg = SunSensorImage(
             sim_time_ns=self.t_ns,
             exposure_ns=round(frame.exposure_s * NS_PER_S),
@@ -423,6 +500,9 @@ class _Mailbox:
         self.done: dict[tuple[str, str], int] = {}
         self.malformed = 0
         self.started = False
+        # Frames the bench holds the world before (a process it restarts must be up first:
+        # a restart's gap is then the same in sim time whatever the wall clock did).
+        self.holds: set[int] = set()
 
     def put(self, sail: str, a: Actuation) -> None:
         with self.cond:
@@ -514,6 +594,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         subs = [session.declare_subscriber(key(run, "act", "*", "actuator"),
                                            zenoh.handlers.Callback(on_act, indirect=False)),
                 session.declare_subscriber(key(run, "ctl", "start"), on_start)]
+
+        def on_hold(sample: Any) -> None:
+            payload = bytes(sample.payload)
+            if len(payload) != 8:
+                box.malformed += 1
+                return
+            t_hold = int.from_bytes(payload, "little", signed=True)
+            with box.cond:
+                if str(sample.key_expr).endswith("/hold"):
+                    box.holds.add(t_hold)
+                else:
+                    box.holds.discard(t_hold)
+                box.cond.notify_all()
+
+        subs.append(session.declare_subscriber(key(run, "ctl", "hold"), on_hold))
+        subs.append(session.declare_subscriber(key(run, "ctl", "release"), on_hold))
+        holds_expired = 0
+
+        def on_image_fault(sample: Any) -> None:
+            sail = str(sample.key_expr).split("/")[-2]
+            with box.cond:  # the main loop renders under the same lock's protection
+                if not world.add_image_fault(sail, bytes(sample.payload)):
+                    box.malformed += 1
+
+        subs.append(session.declare_subscriber(key(run, "ctl", "fault", "*", "image"),
+                                               on_image_fault))
         for kind in sorted({k for _, k in effect_devices}):
             subs.append(session.declare_subscriber(
                 key(run, "act", "*", kind), zenoh.handlers.Callback(on_effect, indirect=False)))
@@ -543,6 +649,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             if stop.is_set():
                 break
             t = world.t_ns
+            with box.cond:
+                guard = time.monotonic() + HOLD_LIMIT_S
+                while t in box.holds and not stop.is_set():
+                    if time.monotonic() > guard:
+                        holds_expired += 1
+                        box.holds.discard(t)
+                        break
+                    box.cond.wait(0.1)
             pub_clock.put(ClockTick(t).pack())
             if effect_devices and cfg.time_mode == "lockstep":
                 # What the rig, the LEDs, the shutters did before t is in this frame's
@@ -574,7 +688,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             sun_truths = {}
             for i, s in enumerate(cfg.sails):
                 if s.name in pub_sense:
-                    img, st = world.sense_sunsensor(i)
+                    with box.cond:  # image faults arrive on zenoh's thread
+                        img, st = world.sense_sunsensor(i)
                     sun_truths[i] = st
                     pub_sense[s.name].put(img.pack())
             if record is not None:
@@ -618,7 +733,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         for sub in subs:
             sub.undeclare()
     # One line for the bench's summary: what this process refused (malformed payloads).
-    print("STATS " + json.dumps({"malformed_payloads": box.malformed}), flush=True)
+    print("STATS " + json.dumps({"malformed_payloads": box.malformed,
+                                 "images_faulted": world.images_faulted,
+                                 "holds_expired": holds_expired}), flush=True)
     return 0
 
 

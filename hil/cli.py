@@ -392,6 +392,39 @@ def _run(args: argparse.Namespace) -> int:
     return status
 
 
+# -- campaign -------------------------------------------------------------------------------
+
+
+def _campaign_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario file, e.g. scenarios/single-sail.toml")
+    p.add_argument("--faults", default="all",
+                   help="'all' or comma-separated catalogue names (e.g. dead,kill-fsw)")
+    p.add_argument("--out", metavar="DIR", help="campaign folder (default: "
+                   "runs/campaign-<date>-<time>)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field for every run (repeatable)")
+    p.add_argument("--start-s", type=float, default=15.0, help="fault start, sim s (15)")
+    p.add_argument("--fault-s", type=float, default=10.0, help="fault length, sim s (10)")
+    p.add_argument("--duration-s", type=float, default=40.0, help="each run, sim s (40)")
+
+
+def _campaign(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hil.campaign import run_campaign
+    from hil.scenario import ScenarioError
+
+    out = Path(args.out) if args.out else Path("runs") / (
+        f"campaign-{time.strftime('%Y%m%d-%H%M%S')}")
+    try:
+        run_campaign(args.scenario, out, faults=args.faults, overrides=list(args.set),
+                     start_s=args.start_s, fault_s=args.fault_s, duration_s=args.duration_s)
+    except ScenarioError as exc:
+        print(f"hil campaign: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 # -- render ---------------------------------------------------------------------------------
 
 
@@ -521,6 +554,8 @@ def _mcap(args: argparse.Namespace) -> int:
 
 COMMANDS: list[Command] = [
     Command("run", "run a scenario: every process real, a run folder written", _run_args, _run),
+    Command("campaign", "run every catalogue fault in turn and tabulate detection and "
+            "recovery", _campaign_args, _campaign),
     Command("render", "render one sensor image of a scenario, with its truth sidecar",
             _render_args, _render),
     Command("report", "plots, an animation and one HTML page of a run folder", _report_args,

@@ -15,6 +15,16 @@ Order of events:
    dies (with its exit code in the events and the summary), or on Ctrl-C;
 7. every child gets SIGTERM, then SIGKILL if it has not gone within a few seconds; the
    summary is written. No process is left behind.
+
+Faults (:mod:`hil.faults`): bus faults go to the arbiter (``--faults``), device and image
+faults into the configs of the processes that apply them; the launcher watches the world's
+clock ticks and logs each fault in ``events.jsonl`` when it fires and when it clears
+(``fault_fired``/``fault_cleared``, sim ns, kind, target, parameters), and does the process
+faults itself, by PID: SIGKILL, SIGSTOP/SIGCONT, a restart. A process that dies is started
+again (a fresh boot, same config) when its fault or its sail's ``restart`` list says so; the
+run goes on and ``process_restart`` records the gap. Every child gets SIGKILL from the
+kernel if the launcher itself dies (``PR_SET_PDEATHSIG``): a launcher killed with SIGKILL
+leaves no process behind, and its files (flushed line by line) up to that moment.
 """
 
 from __future__ import annotations
@@ -22,6 +32,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import csv
+import ctypes
 import json
 import math
 import os
@@ -42,6 +53,20 @@ from hil.topology import Proc, processes
 
 STOP_GRACE_S = 5.0
 START_TIMEOUT_S = 120.0
+PR_SET_PDEATHSIG = 1
+INJECTED_ID0 = 1000  # ids of faults injected during a run (declared ones: their index)
+
+try:  # resolved here, not in the forked child (which may only make the call)
+    _PRCTL: Any = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):  # not Linux
+    _PRCTL = None
+
+
+def _die_with_parent() -> None:
+    # In the child between fork and exec: the kernel kills it when the launcher's thread
+    # that started it goes (a launcher killed with SIGKILL leaves nothing behind).
+    if _PRCTL is not None:
+        _PRCTL(PR_SET_PDEATHSIG, int(signal.SIGKILL))
 
 
 class RunError(HilError):
@@ -56,6 +81,8 @@ class Child:
     popen: subprocess.Popen[bytes]
     log: IO[bytes]
     exit_code: int | None = None
+    expected_exit: bool = False  # a process fault stopped it: not a failure of the run
+    replaced: bool = False  # a restart took its place
 
 
 class Events:
@@ -65,13 +92,17 @@ class Events:
         self._f = path.open("a", buffering=1)
         self._lock = threading.Lock()
         self.counts: collections.Counter[str] = collections.Counter()
+        self.listeners: list[Callable[[dict[str, Any]], None]] = []
 
-    def __call__(self, kind: str, **fields: Any) -> None:
-        rec = {"event": kind, "wall_time": round(time.time(), 6), **fields}
+    def __call__(self, event: str, /, **fields: Any) -> None:
+        rec = {"event": event, "wall_time": round(time.time(), 6), **fields}
         with self._lock:
-            self.counts[kind] += 1
-            self._f.write(json.dumps(rec, sort_keys=True) + "\n")
-            self._f.flush()
+            self.counts[event] += 1
+            if not self._f.closed:
+                self._f.write(json.dumps(rec, sort_keys=True, default=str) + "\n")
+                self._f.flush()
+        for fn in self.listeners:
+            fn(rec)
 
     def close(self) -> None:
         self._f.close()
@@ -131,9 +162,10 @@ class Launcher:
             user = self._user_fsw_command(p)
             cmd = [*user, str(cfg_path)] if user else [sys.executable, "-m", "flightsw", "--config",
                                                         str(cfg_path)]
-        log = (log_dir / f"{p.name}.log").open("wb")
+        log = (log_dir / f"{p.name}.log").open("ab")
         popen = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, start_new_session=True)
+                                 stdin=subprocess.DEVNULL, start_new_session=True,
+                                 preexec_fn=_die_with_parent)
         child = Child(p, popen, log)
         self.children.append(child)
         return child
@@ -154,15 +186,17 @@ class Launcher:
                "--data-bitrate", str(self.sc.data["bus"]["data_bitrate"]),
                "--seed", str(r["seed"]), "--frame-ms", str(r["frame_ms"]),
                "--quantum-us", str(self.sc.data["bus"]["lockstep_quantum_us"])]
-        faults = self.sc.data["fault"]
-        if faults:
+        from hil.faults import BusFault, from_scenario
+
+        bus_faults = [f.table() for f in from_scenario(self.sc) if isinstance(f, BusFault)]
+        if bus_faults:
             fpath = self.out / "config" / "faults.json"
-            fpath.write_text(json.dumps(faults, indent=1))
+            fpath.write_text(json.dumps(bus_faults, indent=1))
             cmd += ["--faults", str(fpath)]
         self.arbiter_log = (log_dir / "arbiter.log").open("w")
         self.arbiter = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.arbiter_log,
                                         stdin=subprocess.DEVNULL, text=True,
-                                        start_new_session=True)
+                                        start_new_session=True, preexec_fn=_die_with_parent)
         assert self.arbiter.stdout is not None
         ready, _, _ = select.select([self.arbiter.stdout], [], [], START_TIMEOUT_S)
         line = self.arbiter.stdout.readline() if ready else ""  # READY, or EOF if it died
@@ -335,6 +369,7 @@ class Run(Launcher):
         self.mcap: Any = None  # hil.recording.McapRecorder when [outputs] mcap
         self.truth_listeners = []
         self.can_listeners = []
+        self.event_listeners: list[Callable[[dict[str, Any]], None]] = []
         self.world_status: Any = None
         self.truth_by_time: dict[int, Any] = {}
         self.theta_errors: dict[str, list[float]] = {}
@@ -350,6 +385,213 @@ class Run(Launcher):
         self._drained = threading.Condition()
         self._match_lock = threading.Lock()  # truth and bus frames come on different threads
         self.finished = threading.Event()
+        # Faults: (id, fault) in the order they were declared or injected; the world's last
+        # clock tick; restarts due (sim ns, process name, down since sim ns).
+        self.fault_schedule: list[tuple[int, Any]] = []
+        self._fired: set[int] = set()
+        self._cleared: set[int] = set()
+        self._fault_lock = threading.RLock()
+        self._pending_inject: list[tuple[int, Any]] = []
+        self._inject_log: list[tuple[int, Any]] = []
+        self._restarts: list[tuple[int, str, int]] = []
+        self._down_since: dict[str, int] = {}
+        self.tick_ns = -1
+        self.session: Any = None
+        self.modes: dict[str, int] = {}
+        self.restart_count = 0
+        self._wake: threading.Condition | None = None
+        self._alive: set[str] = set()
+        self._last_startup_s = 0.0
+
+    # -- faults ----------------------------------------------------------------------------
+    def inject(self, table: dict[str, Any]) -> Any:
+        """Add a fault to the running bench (a ``[[fault]]`` table, times in sim s); it is
+        logged when it fires and clears like a declared one. Raises ScenarioError for a bad
+        table and ValueError for a start the world has already passed."""
+        from hil.faults import from_table
+
+        sails = {s["name"]: list(s["devices"]) for s in self.sc.sails}
+        f = from_table(table, source="inject", path="fault", sails=sails,
+                       run_seed=int(self.sc.data["run"]["seed"]))
+        with self._fault_lock:
+            if self.tick_ns >= 0 and f.start_ns <= self.tick_ns:
+                raise ValueError(f"fault {f.kind} at {f.start_ns / 1e9:.3f} s: the world is "
+                                 f"already at {self.tick_ns / 1e9:.3f} s; inject it later")
+            fid = INJECTED_ID0 + sum(1 for i, _ in self.fault_schedule if i >= INJECTED_ID0)
+            self.fault_schedule.append((fid, f))
+            if isinstance(getattr(self, "events", None), Events):
+                self.events("fault_injected", id=fid, **f.describe())
+            else:  # before the run's files exist: logged when they do
+                self._inject_log.append((fid, f))
+            if self.session is None:
+                self._pending_inject.append((fid, f))
+            else:
+                self._send_fault(fid, f)
+                self._send_hold(f)
+        return f
+
+    def _send_fault(self, fid: int, f: Any) -> None:
+        import zenoh
+
+        from envsim.wire import key
+        from hil.faults import BusFault
+        from hil.vcan.wire import fault_key, pack_fault_rule
+
+        block = zenoh.CongestionControl.BLOCK
+        if isinstance(f, BusFault):
+            self.session.put(fault_key(self.run_id, f.sail), pack_fault_rule(f.rule()),
+                             congestion_control=block)
+        elif f.device:
+            self.session.put(key(self.run_id, "ctl", "fault", f.sail, f.device), f.wire(fid),
+                             congestion_control=block)
+
+    def _restart_due(self, f: Any) -> int | None:
+        """When a process fault's restart is due (sim ns), or None."""
+        if getattr(f, "kind", "") == "restart":
+            return int(f.start_ns)
+        if getattr(f, "kind", "") == "kill" and f.restart:
+            return int(f.start_ns if f.end_ns is None else f.end_ns)
+        return None
+
+    def _send_hold(self, f: Any) -> None:
+        """Ask the world to wait before the frame after a restart is due, until the
+        restarted process is up (released in :meth:`_do_restarts`)."""
+        import zenoh
+
+        from envsim.wire import key
+
+        due = self._restart_due(f)
+        if due is None or self.session is None:
+            return
+        self.session.put(key(self.run_id, "ctl", "hold"),
+                         (due + self._frame_ns()).to_bytes(8, "little", signed=True),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def _frame_ns(self) -> int:
+        return int(self.sc.data["run"]["frame_ms"]) * 1_000_000
+
+    def _on_tick(self, t: int) -> None:
+        """A world frame starts at sim ``t``: log the faults that fire or clear, and do the
+        process faults (on zenoh's thread: a signal lands within the frame)."""
+        from hil.faults import ProcessFault
+
+        with self._fault_lock:
+            self.tick_ns = max(self.tick_ns, t)
+            for fid, f in self.fault_schedule:
+                if fid not in self._fired and f.start_ns <= t:
+                    self._fired.add(fid)
+                    self.events("fault_fired", id=fid, sim_time_ns=f.start_ns, tick_ns=t,
+                                **f.describe())
+                    if isinstance(f, ProcessFault):
+                        self._process_fault(f, t, begin=True)
+                if (f.end_ns is not None and fid in self._fired and fid not in self._cleared
+                        and f.end_ns <= t):
+                    self._cleared.add(fid)
+                    self.events("fault_cleared", id=fid, sim_time_ns=f.end_ns, tick_ns=t,
+                                **f.describe())
+                    if isinstance(f, ProcessFault):
+                        self._process_fault(f, t, begin=False)
+        if self._wake is not None:
+            with self._wake:
+                self._wake.notify_all()
+
+    def _live_child(self, name: str) -> Child | None:
+        for c in reversed(self.children):
+            if c.proc.name == name and not c.replaced and c.popen.poll() is None:
+                return c
+        return None
+
+    def _process_fault(self, f: Any, t: int, *, begin: bool) -> None:
+        name = f.proc_name
+        if f.kind == "pause":
+            c = self._live_child(name)
+            if c is not None:
+                _signal(c.popen.pid, signal.SIGSTOP if begin else signal.SIGCONT)
+                self.events("process_paused" if begin else "process_resumed", name=name,
+                            pid=c.popen.pid, sim_time_ns=t)
+            return
+        if not begin:
+            return
+        c = self._live_child(name)
+        if c is None:
+            self.events("fault_no_target", name=name, kind=f.kind, sim_time_ns=t)
+            return
+        c.expected_exit = True
+        self._down_since[name] = t
+        _signal(c.popen.pid, signal.SIGKILL if f.kind == "kill" else signal.SIGTERM)
+        self.events("process_killed" if f.kind == "kill" else "process_stopped", name=name,
+                    pid=c.popen.pid, sim_time_ns=t)
+        due = self._restart_due(f)
+        if due is not None:
+            self._restarts.append((due, name, t))
+
+    def _restart_policy(self, c: Child) -> bool:
+        for sail in self.sc.sails:
+            if c.proc.sail == sail["name"]:
+                return any(c.proc.name == f"{sail['name']}-{k}" for k in sail["restart"])
+        return False
+
+    def _do_restarts(self, cfg_dir: Path, log_dir: Path) -> None:
+        """Start again (fresh boot, same config) the processes whose restart is due."""
+        with self._fault_lock:
+            due = [r for r in self._restarts if r[0] <= self.tick_ns]
+            self._restarts = [r for r in self._restarts if r[0] > self.tick_ns]
+        for due_ns, name, down_ns in due:
+            old = next((c for c in reversed(self.children)
+                        if c.proc.name == name and not c.replaced), None)
+            if old is None:
+                continue
+            try:
+                old.popen.wait(timeout=STOP_GRACE_S)
+            except subprocess.TimeoutExpired:
+                _signal(old.popen.pid, signal.SIGKILL)
+                old.popen.wait()
+            old.exit_code = old.popen.returncode
+            old.replaced = True
+            old.log.close()
+            new = self._start_child(old.proc, cfg_dir, log_dir)
+            self.restart_count += 1
+            up = self._await_up(new)
+            # The world waits (held) before the frame after the restart was due.
+            t = due_ns + self._frame_ns()
+            self.events("process_restart", name=name, role=old.proc.role, pid=new.popen.pid,
+                        old_pid=old.popen.pid, old_exit_code=old.exit_code, sim_time_ns=t,
+                        down_since_ns=down_ns, gap_ns=t - down_ns, up=up,
+                        startup_wall_s=round(self._last_startup_s, 3))
+            self._release(due_ns + self._frame_ns())
+
+    def _await_up(self, c: Child) -> bool:
+        """Wait until a (re)started process has its liveliness token (the flight software:
+        its bus node); False if it died or did not come up in START_TIMEOUT_S."""
+        from envsim.wire import key
+
+        t0 = time.monotonic()
+        self._last_startup_s = 0.0
+        cond, alive = self._wake, self._alive
+        if cond is None:
+            return False
+        want = key(self.run_id, "proc", c.proc.name)
+        with cond:
+            while True:
+                if c.proc.role == "fsw":
+                    ok = any(f"/can/{c.proc.sail}/node/fsw/" in n for n in alive)
+                else:
+                    ok = want in alive
+                if ok or c.popen.poll() is not None or self.stop_requested.is_set() \
+                        or time.monotonic() - t0 > START_TIMEOUT_S:
+                    self._last_startup_s = time.monotonic() - t0
+                    return ok
+                cond.wait(0.1)
+
+    def _release(self, t_ns: int) -> None:
+        import zenoh
+
+        from envsim.wire import key
+
+        if self.session is not None:
+            self.session.put(key(self.run_id, "ctl", "release"),
+                             t_ns.to_bytes(8, "little", signed=True),
+                             congestion_control=zenoh.CongestionControl.BLOCK)
 
     # -- recording -------------------------------------------------------------------------
     def _on_truth(self, payload: bytes) -> None:
@@ -422,6 +664,14 @@ class Run(Launcher):
         if not isinstance(decoded, dict):
             return
         sig: dict[str, Any] = decoded
+        mode = int(sig["Mode"])
+        if self.modes.get(channel) != mode:
+            from flightsw.behaviours import Mode
+
+            self.modes[channel] = mode
+            self.events("mode", sail=channel, mode=mode,
+                        mode_name=Mode(mode).name if mode in Mode._value2member_map_ else "?",
+                        sim_time_ns=round(msg.timestamp * 1e9))
         frame_ns = int(self.sc.data["run"]["frame_ms"]) * 1_000_000
         frame_t = round(msg.timestamp * 1e9) // frame_ns * frame_ns
         with self._match_lock:
@@ -454,7 +704,8 @@ class Run(Launcher):
 
         from devices.icd import load_database
         from envsim.constants import get_constants
-        from envsim.wire import WorldStatus, key, new_run_id, zenoh_config
+        from envsim.wire import ClockTick, WorldStatus, clock_key, key, new_run_id, zenoh_config
+        from hil.faults import from_scenario
         from hil.vcan.wire import log_key, node_token_wildcard
 
         self.out.mkdir(parents=True, exist_ok=True)
@@ -465,6 +716,11 @@ class Run(Launcher):
             f"# {self.sc.source}" + (f" --set {' '.join(self.sc.overrides)}"
                                      if self.sc.overrides else "") + "\n" + self.sc.to_toml())
         self.events = Events(self.out / "events.jsonl")
+        self.events.listeners = self.event_listeners
+        with self._fault_lock:
+            for fid, f in self._inject_log:
+                self.events("fault_injected", id=fid, **f.describe())
+            self._inject_log.clear()
         outputs = self.sc.data["outputs"]
         self.recorder = Recorder(self.out, [s["name"] for s in self.sc.sails],
                                  telemetry=outputs["telemetry"], candump=outputs["candump"])
@@ -474,6 +730,8 @@ class Run(Launcher):
         self._au_m = get_constants(self.sc.data["run"]["constants"]).au_m
         self.last_sim_ns = 0
         self.run_id = new_run_id()
+        with self._fault_lock:
+            self.fault_schedule[:0] = list(enumerate(from_scenario(self.sc)))
         outputs = self.sc.data["outputs"]
         if outputs["mcap"] or outputs["mcap_images"]:
             from hil.recording import McapRecorder
@@ -485,7 +743,9 @@ class Run(Launcher):
         self.wall_start = time.monotonic()
         prev_handlers = _install_signal_handlers(self.stop_requested)
         status_cond = threading.Condition()
+        self._wake = status_cond
         alive: set[str] = set()
+        self._alive = alive
         try:
             self._start_arbiter(log_dir)
             self.events("arbiter_ready", endpoint=self.endpoint, run=self.run_id,
@@ -511,7 +771,16 @@ class Run(Launcher):
                             alive.discard(name)
                         status_cond.notify_all()
 
+                def on_tick(sample: Any) -> None:
+                    try:
+                        t = ClockTick.unpack(bytes(sample.payload)).sim_time_ns
+                    except ValueError:
+                        self.events("malformed", source="clock")
+                        return
+                    self._on_tick(t)
+
                 subs = [
+                    session.declare_subscriber(clock_key(self.run_id), on_tick),
                     session.declare_subscriber(key(self.run_id, "truth"),
                                                lambda s: self._on_truth(bytes(s.payload))),
                     session.declare_subscriber(key(self.run_id, "world", "status"), on_status),
@@ -531,6 +800,13 @@ class Run(Launcher):
                     c = self._start_child(p, cfg_dir, log_dir)
                     self.events("process_start", name=p.name, role=p.role, pid=c.popen.pid)
                 self._await_ready(procs, alive, status_cond)
+                with self._fault_lock:  # injected before the start: in place for frame 0
+                    self.session = session
+                    for fid, f in self._pending_inject:
+                        self._send_fault(fid, f)
+                    self._pending_inject.clear()
+                    for _, f in self.fault_schedule:
+                        self._send_hold(f)
                 session.put(key(self.run_id, "ctl", "start"), b"",
                             congestion_control=zenoh.CongestionControl.BLOCK)
                 self.run_wall_start = time.monotonic()
@@ -543,6 +819,7 @@ class Run(Launcher):
                         st = self.world_status
                     if st is not None:
                         progress.update(st.sim_time_ns)
+                    self._do_restarts(cfg_dir, log_dir)
                     dead = self._dead_child()
                     if st is not None and st.done:
                         self.outcome = "finished"
@@ -564,6 +841,8 @@ class Run(Launcher):
                 self.cpu_seconds = {name: cpu[name] - t0 for name, t0 in self._cpu_start.items()
                                     if name in cpu}
                 self._collect_bus_stats(session)
+                with self._fault_lock:
+                    self.session = None
                 for s in subs:
                     s.undeclare()
         except RunError as exc:
@@ -572,6 +851,7 @@ class Run(Launcher):
         finally:
             if not self.wall_end:
                 self.wall_end = time.monotonic()
+            self.session = None
             self.stop_all()
             for c in self.children:
                 self.events("process_exit", name=c.proc.name, role=c.proc.role,
@@ -646,9 +926,19 @@ class Run(Launcher):
         return out
 
     def _dead_child(self) -> Child | None:
-        for c in self.children:
-            if c.exit_code is None and c.popen.poll() is not None:
+        for c in list(self.children):
+            if c.exit_code is None and not c.replaced and c.popen.poll() is not None:
                 c.exit_code = c.popen.returncode
+                if c.expected_exit:
+                    continue  # a process fault did it; its restart (if any) is queued
+                if getattr(self, "_restarts", None) is not None and self._restart_policy(c):
+                    t = getattr(self, "tick_ns", 0)
+                    self.events("process_died", name=c.proc.name, role=c.proc.role,
+                                pid=c.popen.pid, exit_code=c.exit_code, sim_time_ns=t,
+                                restart=True)
+                    with self._fault_lock:
+                        self._restarts.append((t, c.proc.name, t))
+                    continue
                 return c
         if self.arbiter is not None and self.arbiter.poll() is not None:
             raise RunError(f"the bus arbiter exited with code {self.arbiter.returncode}")
@@ -708,6 +998,9 @@ class Run(Launcher):
                              **stats_by_bus.get(name, {})}
                       for name in self.recorder.sail_names},
             "faults_fired": sum(len(b.get("fault_log", [])) for b in stats_by_bus.values()),
+            # the catalogue's faults (hil.faults), declared and injected, as they fired
+            "faults": self._fault_summary(),
+            "process_restarts": self.restart_count,
             "final": final,
             "estimate_errors": {
                 name: {"theta_deg": stats(self.theta_errors.get(name, [])),
@@ -718,6 +1011,21 @@ class Run(Launcher):
         (self.out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
         self.summary = summary
         return summary
+
+    def _fault_summary(self) -> dict[str, Any]:
+        with self._fault_lock:
+            sched = list(self.fault_schedule)
+            fired, cleared = set(self._fired), set(self._cleared)
+        by_kind: dict[str, dict[str, int]] = {}
+        for fid, f in sched:
+            k = by_kind.setdefault(f.kind, {"declared": 0, "injected": 0, "fired": 0,
+                                            "cleared": 0})
+            k["injected" if fid >= INJECTED_ID0 else "declared"] += 1
+            k["fired"] += fid in fired
+            k["cleared"] += fid in cleared
+        return {"declared": sum(1 for i, _ in sched if i < INJECTED_ID0),
+                "injected": sum(1 for i, _ in sched if i >= INJECTED_ID0),
+                "fired": len(fired), "cleared": len(cleared), "by_kind": by_kind}
 
     def _final_bodies(self) -> dict[str, dict[str, float]]:
         """Each sail's last true θ and its place relative to the first ball (the paper's

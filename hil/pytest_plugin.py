@@ -9,6 +9,18 @@ Registered as a pytest plugin (entry point ``pytest11``: ``hil``)::
                                   within_sim_s=200)
         bench.assert_can("sail0", 0x0B0, within_sim_s=5)      # a turn command goes out
 
+Faults (the catalogue of :mod:`hil.faults`) go in while the bench runs, at simulated
+times; the outcome is asserted in simulated time::
+
+        bench.inject({"kind": "dead", "sail": "sail0"}, at=20.0, until=40.0)
+        ev = bench.await_event("fault_fired", within_sim_s=30)
+        t_safe = bench.assert_mode("sail0", Mode.SAFE, after_s=20.0, within_sim_s=4.0)
+
+A fault is best injected before the world starts (right after ``hil_bench(...)``: the
+launcher sends it with the start, so it is in place at its time exactly); one injected
+later applies at its time only if it reaches its process first, and one whose time the
+world has passed is refused (ValueError).
+
 Waits are bounded in *simulated* seconds; a wall-clock guard only stops a stuck bench from
 hanging the test (and fails it, saying so).
 """
@@ -57,8 +69,10 @@ class Bench:
         self._cond = threading.Condition()
         self._truths: list[TruthView] = []
         self._frames: list[tuple[str, Any]] = []
+        self._events: list[dict[str, Any]] = []
         run.truth_listeners.append(self._on_truth)
         run.can_listeners.append(self._on_can)
+        run.event_listeners.append(self._on_event)
         self.exit_code: int | None = None
         self._thread = threading.Thread(target=self._main, name="hil-bench", daemon=True)
         self._thread.start()
@@ -73,6 +87,11 @@ class Bench:
     def _on_truth(self, t: Any) -> None:
         with self._cond:
             self._truths.append(TruthView(t))
+            self._cond.notify_all()
+
+    def _on_event(self, ev: dict[str, Any]) -> None:
+        with self._cond:
+            self._events.append(ev)
             self._cond.notify_all()
 
     def _on_can(self, channel: str, msg: Any) -> None:
@@ -133,6 +152,66 @@ class Bench:
 
         hits: list[Any] = self._wait(find, until, f"{count} × id {arbitration_id:#x} on {channel}")
         return hits
+
+    # -- faults ------------------------------------------------------------------------------
+    def inject(self, fault: dict[str, Any], *, at: float, until: float | None = None) -> Any:
+        """Inject a fault (a ``[[fault]]`` table without its times) from sim second ``at``
+        to ``until`` (None: to the end); returns the :mod:`hil.faults` object."""
+        table = {**fault, "start_s": float(at)}
+        if until is not None:
+            table["end_s"] = float(until)
+        return self.run.inject(table)
+
+    def events(self, kind: str | None = None) -> list[dict[str, Any]]:
+        """The run's events so far (``events.jsonl`` records), of one kind if given."""
+        with self._cond:
+            return [e for e in self._events if kind is None or e["event"] == kind]
+
+    def await_event(self, kind: str, /, *, within_sim_s: float,
+                    after_s: float | None = None, **match: Any) -> dict[str, Any]:
+        """The first event of ``kind`` (with the fields in ``match``) at sim time ≥
+        ``after_s`` (default: now) — events without a sim time count from the call on —
+        seen before sim time ``after_s + within_sim_s``."""
+        start = len(self._events)
+        t0 = self.sim_time_s if after_s is None else after_s
+
+        def find() -> dict[str, Any] | None:
+            for i, e in enumerate(self._events):
+                if e["event"] != kind or any(e.get(k) != v for k, v in match.items()):
+                    continue
+                t = e.get("sim_time_ns")
+                if (t is not None and t / 1e9 >= t0) or (t is None and i >= start):
+                    return e
+            return None
+
+        found: dict[str, Any] = self._wait(find, t0 + within_sim_s, f"event {kind} {match}")
+        return found
+
+    def assert_mode(self, sail: str, mode: int, *, within_sim_s: float,
+                    after_s: float | None = None) -> float:
+        """Sim time (s) of the first FSW_Estimates frame of ``sail`` whose Mode is ``mode``
+        (:class:`flightsw.behaviours.Mode`) at or after ``after_s`` (default: now), within
+        ``within_sim_s``; raises :class:`BenchTimeout` otherwise."""
+        from devices.icd import load_database
+
+        msg_def = load_database().get_message_by_name("FSW_Estimates")
+        t0 = self.sim_time_s if after_s is None else after_s
+
+        def find() -> float | None:
+            for ch, m in self._frames:
+                if ch != sail or m.arbitration_id != msg_def.frame_id or m.timestamp < t0:
+                    continue
+                try:
+                    sig: Any = msg_def.decode(bytes(m.data), decode_choices=False)
+                except Exception:
+                    continue
+                if int(sig["Mode"]) == int(mode):
+                    return float(m.timestamp)
+            return None
+
+        name = getattr(mode, "name", str(mode))
+        found: float = self._wait(find, t0 + within_sim_s, f"{sail} in mode {name}")
+        return found
 
     def stop(self) -> None:
         """Stop the run (as Ctrl-C would) and wait until every process is reaped."""

@@ -19,7 +19,8 @@ Sections::
                    [sail.sunsensor], [sail.actuator], [sail.clock], [sail.led], [sail.stereo]
                    device parameters
     [outputs]      candump, telemetry, report, mcap, mcap_images
-    [[fault]]      kind, bus, start_s, end_s, ...   (see hil.faults)
+    [[fault]]      kind, bus | sail, start_s, end_s | duration_s, seed, parameters
+                   (the catalogue and each kind's parameters: hil.faults)
 """
 
 from __future__ import annotations
@@ -92,7 +93,9 @@ def _choice(*choices: str, default: str | None = None) -> Field:
 
 
 def _name(default: str | None = None) -> Field:
-    return Field(str, default, default is None, lambda v: bool(_NAME_RE.fullmatch(v)),
+    # default "": optional, left unset (None)
+    return Field(str, default or None, default is None,
+                 lambda v: bool(_NAME_RE.fullmatch(v)),
                  "a name of lowercase letters, digits, '-' or '_', starting with a letter")
 
 
@@ -160,6 +163,11 @@ SAIL_SCHEMA: dict[str, Any] = {
     "reflectivity": _f(FLOAT, 1.0, 0.0, 1.0),
     "clock_offset_s": _f(FLOAT, 0.0, -1e6, 1e6, unit="s"),
     "clock_drift_ppm": _f(FLOAT, 0.0, -1000.0, 1000.0, unit="ppm"),
+    # processes of this sail ("fsw" or a device kind) the supervisor starts again, from a
+    # fresh boot, when they die during the run
+    "restart": Field(list, [], False,
+                     lambda v: all(x in ("fsw", *DEVICE_KINDS, "shutter") for x in v),
+                     "a list of 'fsw' or device kinds"),
     "devices": Field(list, list(DEFAULT_DEVICES), False,
                      lambda v: all(isinstance(x, str) and x in DEVICE_KINDS for x in v)
                      and len(set(v)) == len(v),
@@ -178,20 +186,30 @@ BALL_SCHEMA: dict[str, Any] = {
     "radius_m": _f(FLOAT, 20.0, 0.0, 1e6, lo_open=True, unit="m, as cameras see it"),
     "geometric_albedo": _f(FLOAT, 0.15, 0.0, 1.0),
 }
-FAULT_KINDS = ("drop", "corrupt", "delay", "duplicate", "babble", "stuck_dominant",
-               "transceiver_off")
+# The [[fault]] table: every field of every fault family (hil.faults), all optional here;
+# hil.faults.from_table checks which apply to the kind, what it needs, and the target.
+_ANY_NUMBER = Field(FLOAT, None, False, lambda v: math.isfinite(v), "a number")
+_WHOLE = Field(int, None, False, lambda v: True, "a whole number")
 FAULT_SCHEMA: dict[str, Any] = {
-    "kind": Field(str, None, True, lambda v: v in FAULT_KINDS,
-                  "one of " + ", ".join(FAULT_KINDS)),
-    "bus": _name(),
+    "kind": Field(str, None, True, lambda v: True, "a fault kind (see hil.faults)"),
+    "bus": _name(""),
+    "sail": _name(""),
     "node": Field(str, None, False, lambda v: bool(v), "a node name on that bus"),
     "ids": Field(list, None, False, lambda v: all(isinstance(x, int) and 0 <= x < 2**29
                                                   for x in v), "a list of CAN ids"),
-    "probability": _f(FLOAT, 1.0, 0.0, 1.0),
-    "start_s": _f(FLOAT, 0.0, 0.0, unit="s of sim time"),
+    "device": Field(str, None, False, lambda v: True, "a device kind"),
+    "process": Field(str, None, False, lambda v: True, "'fsw' or a device kind"),
+    "restart": Field(bool, None),
+    "seed": _WHOLE,
+    "probability": _f(FLOAT, None, 0.0, 1.0),
+    "start_s": _f(FLOAT, None, 0.0, unit="s of sim time"),
     "end_s": _f(FLOAT, None, 0.0, unit="s of sim time"),
-    "delay_ms": _f(FLOAT, 0.0, 0.0, 1e5, unit="ms"),
-    "babble_id": _f(int, 0, 0, 2**29 - 1),
+    "duration_s": _f(FLOAT, None, 0.0, lo_open=True, unit="s of sim time"),
+    "delay_ms": _f(FLOAT, None, 0.0, 1e5, unit="ms"),
+    "babble_id": _f(int, None, 0, 2**29 - 1),
+    "bias_deg": _ANY_NUMBER, "sigma_deg": _ANY_NUMBER, "scale": _ANY_NUMBER,
+    "step_s": _ANY_NUMBER, "drift_ppm": _ANY_NUMBER,
+    "pixels": _WHOLE, "level_dn": _WHOLE, "radius_px": _WHOLE, "mask": _WHOLE,
 }
 SCHEMA: dict[str, Any] = {
     "run": {
@@ -283,14 +301,12 @@ def _cross_checks(source: str, sc: dict[str, Any]) -> None:
             names[body["name"]] = section
     if not sc["sail"]:
         raise ScenarioError(source, "sail", "missing; expected at least one [[sail]]")
-    sail_names = {s["name"] for s in sc["sail"]}
+    from hil.faults import from_table
+
+    sails = {s["name"]: list(s["devices"]) for s in sc["sail"]}
     for i, fault in enumerate(sc["fault"]):
-        if fault["bus"] not in sail_names:
-            raise ScenarioError(source, f"fault[{i}].bus", f"got {fault['bus']!r}; expected "
-                                f"the name of a sail ({', '.join(sorted(sail_names))})")
-        if fault["end_s"] is not None and fault["end_s"] <= fault["start_s"]:
-            raise ScenarioError(source, f"fault[{i}].end_s", f"got {fault['end_s']}; expected "
-                                f"a time after start_s = {fault['start_s']}")
+        from_table(fault, source=source, path=f"fault[{i}]", sails=sails,
+                   run_seed=int(sc["run"]["seed"]))
     for i, sail in enumerate(sc["sail"]):
         fsw = sail["fsw"]
         if fsw["behaviour"] in ("hold-theta", "sun-track") and not {"sunsensor", "actuator",

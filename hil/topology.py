@@ -7,10 +7,12 @@ the two cannot disagree about wiring.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import Any
 
 from devices.icd import dbc_path
+from hil.faults import Fault, from_scenario
 from hil.scenario import Scenario
 
 NS = 1_000_000_000
@@ -63,7 +65,16 @@ def world_config(sc: Scenario, run: str, endpoint: str) -> dict[str, Any]:
         "run": run,
         "endpoint": endpoint,
         "flash_link": flash_link(sc),
+        # the declared faults of the sun sensors' pictures, applied in the render
+        "image_faults": [{**json.loads(f.wire(i)), "sail": f.sail}
+                         for i, f in enumerate(from_scenario(sc)) if f.device == "image"],
     }
+
+
+def device_faults(faults: list[Fault], sail: str, kind: str) -> list[dict[str, Any]]:
+    """The declared faults one device process applies itself (hil.faults' wire JSON)."""
+    return [json.loads(f.wire(i)) for i, f in enumerate(faults)
+            if f.sail == sail and f.device == kind]
 
 
 def bus_kwargs(sc: Scenario, sail: dict[str, Any], node: str, run: str, endpoint: str,
@@ -87,6 +98,7 @@ def device_config(sc: Scenario, sail: dict[str, Any], kind: str, run: str,
         "clock_drift_ppm": sail["clock_drift_ppm"],
         "params": dict(sail.get(kind, {})),
         "flash_receiver": kind == "sunsensor" and flash_link(sc),
+        "faults": device_faults(from_scenario(sc), sail["name"], kind),
         "bus": bus_kwargs(sc, sail, kind, run, endpoint,
                           receive_own_messages=(kind == "clock"), lockstep_ticked=True,
                           can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False}

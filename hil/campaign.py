@@ -1,0 +1,187 @@
+"""``hil campaign SCENARIO --faults all``: every catalogue fault in turn, one short run each.
+
+Each fault of :func:`hil.faults.catalogue` (or those named) is added to the scenario on its
+first sail, on from ``start_s`` for ``fault_s``; a run without faults comes first as the
+reference. From each run folder the campaign reads the flight software's mode changes
+(``mode`` events, from its FSW_Estimates frames), the bus frame counts and the telemetry,
+and writes one row per fault to ``campaign.csv`` and ``campaign.md``:
+
+- *detected*: the mode left the one it had when the fault began, before the run ended;
+- *detection_s*: how long after the fault began (simulated seconds);
+- *recovered*: detected, and back in the mode it had before by the end of the run;
+- *frames_lost*: the reference run's frames on the sail's bus minus this run's (negative:
+  the fault added frames — duplicates, babble, retransmissions);
+- *ticks_lost*: world frames missing from ``telemetry.csv`` (target: 0 whatever the fault).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from hil.faults import CatalogueEntry, catalogue
+from hil.launcher import Run
+from hil.scenario import Scenario, load, validate
+
+NS = 1_000_000_000
+
+
+@dataclass
+class Row:
+    """One fault's outcome."""
+
+    fault: str
+    kind: str
+    outcome: str
+    detected: bool
+    detection_s: float | None
+    mode_before: str
+    mode_during: str
+    recovered: bool | None
+    frames_lost: int
+    ticks_lost: int
+    missed_deadlines: int
+    wall_s: float
+
+
+def _strip_none(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _strip_none(x) for k, x in v.items() if x is not None}
+    if isinstance(v, list):
+        return [_strip_none(x) for x in v]
+    return v
+
+
+def with_fault(sc: Scenario, table: dict[str, Any] | None) -> Scenario:
+    """The scenario with its declared faults replaced by ``table`` (none: no fault)."""
+    doc = _strip_none(sc.data)
+    doc["fault"] = [table] if table else []
+    out = validate(doc, sc.source)
+    out.overrides = list(sc.overrides)
+    return out
+
+
+def _analyse(run_dir: Path, sail: str, start_s: float, frame_ns: int, duration_s: float
+             ) -> dict[str, Any]:
+    modes: list[tuple[float, str]] = []
+    for line in (run_dir / "events.jsonl").read_text().splitlines():
+        try:
+            ev = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if ev.get("event") == "mode" and ev.get("sail") == sail:
+            modes.append((ev["sim_time_ns"] / NS, ev["mode_name"]))
+    before = [m for t, m in modes if t < start_s]
+    mode_before = before[-1] if before else "BOOT"
+    after = [(t, m) for t, m in modes if t >= start_s]
+    change = next(((t, m) for t, m in after if m != mode_before), None)
+    final = modes[-1][1] if modes else "BOOT"
+    ticks: set[str] = set()
+    tele = run_dir / "telemetry.csv"
+    if tele.exists():
+        with tele.open() as fh:
+            ticks = {r["sim_time_ns"] for r in csv.DictReader(fh)}
+    summary = json.loads((run_dir / "summary.json").read_text())
+    expected = -(-round(duration_s * NS) // frame_ns)
+    return {"mode_before": mode_before, "detected": change is not None,
+            "detection_s": None if change is None else round(change[0] - start_s, 3),
+            "mode_during": change[1] if change else mode_before,
+            "recovered": None if change is None else final == mode_before,
+            "frames": int(summary["buses"].get(sail, {}).get("frames") or 0),
+            "ticks_lost": expected - len(ticks), "outcome": summary["outcome"],
+            "missed_deadlines": int(summary.get("missed_deadlines") or 0)}
+
+
+def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
+                 overrides: list[str] | None = None, start_s: float = 15.0,
+                 fault_s: float = 10.0, duration_s: float = 40.0,
+                 progress: IO[str] | None = None) -> list[Row]:
+    """Run the campaign; write ``campaign.csv`` and ``campaign.md`` in ``out``."""
+    log = progress if progress is not None else sys.stderr
+    base = load(scenario, [*(overrides or []), f"run.duration_s={duration_s}"])
+    sail = base.sails[0]
+    entries = catalogue(sail["name"], list(sail["devices"]))
+    if faults != "all":
+        names = [n.strip() for n in faults.split(",") if n.strip()]
+        known = {e.name: e for e in entries}
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise ValueError(f"unknown fault {unknown[0]!r}; expected 'all' or names from: "
+                             f"{', '.join(known)}")
+        entries = [known[n] for n in names]
+    out.mkdir(parents=True, exist_ok=True)
+    frame_ns = int(base.data["run"]["frame_ms"]) * 1_000_000
+    t0 = time.monotonic()
+    log.write(f"hil campaign: reference run, then {len(entries)} faults on {sail['name']} "
+              f"({start_s:g} … {start_s + fault_s:g} s of {duration_s:g} s)\n")
+    ref_dir = out / "reference"
+    Run(with_fault(base, None), ref_dir, progress=_Quiet()).execute()
+    ref = _analyse(ref_dir, sail["name"], start_s, frame_ns, duration_s)
+    rows: list[Row] = []
+    for i, e in enumerate(entries, 1):
+        rows.append(_one(base, e, out, sail["name"], start_s, fault_s, duration_s, frame_ns,
+                         ref))
+        r = rows[-1]
+        det = f"detected after {r.detection_s:.3f} s ({r.mode_during})" if r.detected \
+            else "not detected"
+        rec = {True: "recovered", False: "NOT recovered", None: ""}[r.recovered]
+        log.write(f"[{i:2d}/{len(entries)}] {e.name:<18} {r.outcome:<8} {det}; {rec} "
+                  f"frames lost {r.frames_lost}, ticks lost {r.ticks_lost} "
+                  f"({r.wall_s:.1f} s)\n")
+        log.flush()
+    write_tables(out, rows)
+    log.write(f"hil campaign: {len(rows)} faults in {time.monotonic() - t0:.0f} s wall; "
+              f"{out / 'campaign.md'}\n")
+    return rows
+
+
+def _one(base: Scenario, e: CatalogueEntry, out: Path, sail: str, start_s: float,
+         fault_s: float, duration_s: float, frame_ns: int, ref: dict[str, Any]) -> Row:
+    table = {**e.table, "start_s": start_s, "end_s": start_s + fault_s}
+    sc = with_fault(base, table)
+    run_dir = out / e.name
+    w0 = time.monotonic()
+    Run(sc, run_dir, progress=_Quiet()).execute()
+    a = _analyse(run_dir, sail, start_s, frame_ns, duration_s)
+    return Row(e.name, e.table["kind"], a["outcome"], a["detected"], a["detection_s"],
+               a["mode_before"], a["mode_during"], a["recovered"],
+               ref["frames"] - a["frames"], a["ticks_lost"], a["missed_deadlines"],
+               round(time.monotonic() - w0, 1))
+
+
+def write_tables(out: Path, rows: list[Row]) -> None:
+    """``campaign.csv`` and ``campaign.md``."""
+    cols = list(Row.__dataclass_fields__)
+    with (out / "campaign.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=cols)
+        w.writeheader()
+        for r in rows:
+            w.writerow(asdict(r))
+    lines = ["| fault | detected | detection (sim s) | mode | recovered | frames lost | "
+             "ticks lost | run |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r.fault} | {'yes' if r.detected else 'no'} | "
+            f"{'' if r.detection_s is None else f'{r.detection_s:.3f}'} | "
+            f"{r.mode_before} → {r.mode_during} | "
+            f"{'—' if r.recovered is None else ('yes' if r.recovered else 'no')} | "
+            f"{r.frames_lost} | {r.ticks_lost} | {r.outcome} |")
+    (out / "campaign.md").write_text("\n".join(lines) + "\n")
+
+
+class _Quiet:
+    """A progress stream that is not a terminal (no bar per run)."""
+
+    def isatty(self) -> bool:
+        return False
+
+    def write(self, s: str) -> int:
+        return len(s)
+
+    def flush(self) -> None:
+        pass
