@@ -13,6 +13,7 @@ import can
 from devices.node import NS, DeviceNode, NodeState, Out
 
 RUNNING = 1
+MAX_FOLLOW_UP_NS = 2**32 - 1  # CLK_TimeFollowUp.Nanoseconds is 32 bits
 HEARTBEAT_OFFSET_NS = 500_000_000  # housekeeping together, mid-frame: one lockstep round
 
 
@@ -29,6 +30,7 @@ class ClockDevice(DeviceNode):
         self.beacon_ns = beacon_ns
         self._pending: dict[int, int] = {}  # counter → whole seconds of each queued sync
         self.beacons = 0
+        self.stale_syncs = 0  # syncs that went out too late for their follow-up
 
     def on_tick(self, sim_ns: int, frame_ns: int) -> list[Out]:
         """Frames for the frame [sim_ns, sim_ns + frame_ns): beacons and heartbeat."""
@@ -57,9 +59,14 @@ class ClockDevice(DeviceNode):
             if seconds is None:
                 return []
             ns = self.clock.sail_ns(sim_ns) - seconds * NS
+            if not 0 <= ns <= MAX_FOLLOW_UP_NS:
+                # Held back longer than a follow-up can say (a bus-off, a stuck bus): no
+                # follow-up; receivers drop a sync without one (ICD "Time").
+                self.stale_syncs += 1
+                return []
             self.beacons += 1
             return [Out(self.encode("CLK_TimeFollowUp", counter=counter,
-                                    Nanoseconds=max(0, ns)))]
+                                    Nanoseconds=ns))]
         if msg.arbitration_id == 0x000:  # only NMT is addressed to the clock
             c = self.check(msg)
             if c is not None:

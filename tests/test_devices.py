@@ -43,6 +43,21 @@ def test_two_step_beacon_carries_the_sail_time_of_the_syncs_start_of_frame() -> 
     assert sail_t == CLOCK.sail_ns(sof)
 
 
+def test_a_sync_held_back_past_what_a_follow_up_can_say_gets_none() -> None:
+    # Found by a stuck-dominant bus fault: the queued sync went out 10 s late, its
+    # follow-up's 32-bit Nanoseconds overflowed and the clock process died.
+    clk = ClockDevice(CLOCK)
+    sync = next(o for o in clk.on_tick(10 * NS, NS) if o.msg.arbitration_id == 0x010)
+    late = 10 * NS + 10 * NS
+    assert CLOCK.sail_ns(late) - CLOCK.sail_ns(10 * NS) // NS * NS > 2**32 - 1
+    assert clk.on_frame(sync.msg, late) == []
+    assert clk.stale_syncs == 1 and clk.beacons == 0
+    # The next sync, on time, is followed up as usual.
+    nxt = next(o for o in clk.on_tick(21 * NS, NS) if o.msg.arbitration_id == 0x010)
+    (fup,) = clk.on_frame(nxt.msg, 21 * NS + 5_000)
+    assert fup.msg.arbitration_id == 0x011
+
+
 def turn_cmd(codec: Codec, turn: int, step: float = 0.5) -> can.Message:
     return codec.encode("ACT_TurnCmd", Turn=turn, Step_deg=step)
 
