@@ -31,7 +31,6 @@ import csv
 import html
 import json
 import math
-import re
 import sys
 import time
 import tomllib
@@ -55,13 +54,9 @@ ID_STR_ANGLES = 0x262
 ID_STR_BOARD = 0x0E1
 EMCY_IDS = range(0x042, 0x048)
 FSW_MODE_SAFE = 6
-CAN_ERR_FLAG = 0x20000000
 
 REQUIRED_TELEMETRY = ("sim_time_ns", "body", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s",
                       "vz_m_s", "n_s", "n_t", "n_h", "theta_deg", "turning")
-
-_LOG_RE = re.compile(r"^\((?P<ts>[0-9]+(?:\.[0-9]*)?)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-Fa-f]{3}|"
-                     r"[0-9A-Fa-f]{8})#(?P<rest>.*)$")
 
 
 class ReportError(HilError):
@@ -233,33 +228,28 @@ def _load_events(path: Path, notes: list[str]) -> list[dict[str, Any]]:
 
 
 def parse_candump_line(line: str) -> CanFrame:
-    """One candump log line as a :class:`CanFrame`; ValueError if it is not one."""
-    m = _LOG_RE.match(line.strip())
-    if m is None:
-        raise ValueError("expected '(seconds) channel ID#DATA'")
-    t_ns = round(float(m["ts"]) * NS_PER_S)
-    ident = int(m["id"], 16)
-    extended = len(m["id"]) == 8
-    rest = m["rest"]
-    if extended and ident & CAN_ERR_FLAG:
-        data = bytes.fromhex(rest)
-        return CanFrame(t_ns, ident & ~CAN_ERR_FLAG, data, len(data), is_extended=True,
-                        is_error=True)
-    if rest.startswith("#"):
-        nibble = int(rest[1], 16)
-        data = bytes.fromhex(rest[2:])
-        from hil.vcan.bits import length_to_dlc
+    """One candump log line as a :class:`CanFrame` (parsed by :mod:`hil.recording`'s
+    reader, the time exact to the digit); ValueError if it is not one."""
+    from hil.recording import RecordingError
+    from hil.recording import parse_candump_line as parse
+    from hil.vcan.bits import length_to_dlc
 
-        return CanFrame(t_ns, ident, data, length_to_dlc(len(data), is_fd=True),
-                        is_extended=extended, is_fd=True, bitrate_switch=bool(nibble & 1),
-                        error_state_indicator=bool(nibble & 2))
-    if rest[:1] in ("R", "r"):
-        return CanFrame(t_ns, ident, b"", int(rest[1:] or 0), is_extended=extended,
-                        is_remote=True)
-    data = bytes.fromhex(rest)
-    if len(data) > 8:
-        raise ValueError(f"{len(data)} data bytes in a classical frame")
-    return CanFrame(t_ns, ident, data, len(data), is_extended=extended)
+    try:
+        parsed = parse(line)
+    except RecordingError as exc:
+        raise ValueError(str(exc)) from None
+    if parsed is None:
+        raise ValueError("a blank line")
+    t_ns, _, m = parsed
+    data = bytes(m.data)
+    if m.is_error_frame:
+        return CanFrame(t_ns, m.arbitration_id, data, len(data), is_extended=True,
+                        is_error=True)
+    dlc = length_to_dlc(len(data), is_fd=True) if m.is_fd else int(m.dlc)
+    return CanFrame(t_ns, m.arbitration_id, data, dlc, is_extended=m.is_extended_id,
+                    is_remote=m.is_remote_frame, is_fd=m.is_fd,
+                    bitrate_switch=m.bitrate_switch,
+                    error_state_indicator=m.error_state_indicator)
 
 
 def _load_candump(path: Path) -> list[CanFrame]:
