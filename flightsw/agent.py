@@ -401,6 +401,13 @@ class SailAgent:
             raise ConfigError("SAFE follows device health; command another state")
         self.mission_state = state
 
+    def nearest(self) -> tuple[int, float] | None:
+        """The nearest tracked contact after the last step: (id, predicted range m)."""
+        if not self._near:
+            return None
+        r, ident, _ = self._near[0]
+        return ident, r
+
     # -- the step -------------------------------------------------------------------------
     def step(self, x: Senses) -> AgentStep:
         """Sense, arbitrate, servo: the turning for this step and why."""

@@ -24,6 +24,16 @@ Each transmission begins with one dark symbol (``lead_symbols = 1``: the light m
 begin on the lockstep world's frame boundary, FireflyConfig says why), and a sail's first
 message contends like any other (``contend_at_boot``): sails boot together on the bench.
 
+With behaviour ``agent`` the control step is the Sail Agent's (:mod:`flightsw.agent`, its
+settings in the ``agent`` table): each step it gets the sun fix from the fresh sun record
+(None when the sun is out of the sensor's field), every neighbour newly heard on the
+firefly link as a contact (bearing from the flash's α, β; range √(I/E) from the calibrated
+irradiance; one measurement per message heard) and device health (a lost sun sensor or
+actuator: SAFE). Its turning goes out as ACT_TurnCmd with the agent's step, and FSW_Agent
+(state, winning layer, configuration, target, nearest contact) follows FSW_Estimates,
+whose Behaviour carries the same layer. The sensor's ±60° field is all the agent sees:
+nothing here widens it.
+
 :func:`main` is the thin process around it: ``python -m flightsw --config FILE`` (or flags),
 opening its bus with ``can.Bus(interface=…, channel=…, **kwargs)``.
 """
@@ -43,6 +53,18 @@ from typing import Any
 import can
 
 from flightsw import ConfigError, FlightSoftwareError
+from flightsw.agent import (
+    AgentConfig,
+    AgentLayer,
+    AgentState,
+    AgentStep,
+    Contact,
+    ContactKind,
+    SailAgent,
+    Senses,
+    SunFix,
+    sun_body_from_fix,
+)
 from flightsw.behaviours import Behaviours, Decision, Inputs, Layer, Mode, Turn
 from flightsw.drivers import (
     NS,
@@ -68,7 +90,7 @@ from flightsw.firefly import (
 )
 from flightsw.icd import Codec
 
-BEHAVIOURS = ("hold-theta", "sun-track", "edge-on")
+BEHAVIOURS = ("hold-theta", "sun-track", "edge-on", "agent")
 FLASH_RATE_HZ = 10  # the sun sensor's flash frames for the firefly link (the kernel's 100 ms)
 LED_MAX_SYMBOLS = 320  # per LED_Sequence frame (ICD "LED sequences")
 HELLO_FIRST_NS = 2 * NS  # first hello after boot: the flash records have begun by then
@@ -102,6 +124,7 @@ class Config:
     firefly_led_w_sr: float | None = None  # senders' calibrated intensity here, for ranges
     firefly_latency_ms: float = 2000.0  # the kernel's report_latency (FireflyConfig)
     firefly_seed: int = 0  # the back-off draws: seed × 1000 + node id
+    agent: dict[str, Any] = field(default_factory=dict)  # AgentConfig fields (behaviour agent)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
@@ -120,7 +143,38 @@ class Config:
         if "interface" not in cfg.bus or "channel" not in cfg.bus:
             raise ConfigError("bus needs 'interface' and 'channel' (python-can arguments)")
         cfg._check_firefly()
+        if cfg.behaviour == "agent":
+            if not cfg.firefly:
+                raise ConfigError("behaviour 'agent' needs firefly = true: its neighbours "
+                                  "come from the firefly link")
+            cfg.agent_config()
+        elif cfg.agent:
+            raise ConfigError(f"agent {cfg.agent!r} given, but behaviour is "
+                              f"{cfg.behaviour!r}; expected behaviour 'agent'")
         return cfg
+
+    def agent_config(self) -> AgentConfig:
+        """The Sail Agent's config from the ``agent`` table (step: ``step_deg`` unless the
+        table sets it); raises ConfigError naming a bad key or value."""
+        if not isinstance(self.agent, dict):
+            raise ConfigError(f"agent {self.agent!r}; expected a table of AgentConfig fields")
+        known = set(AgentConfig.__dataclass_fields__) - {"configurations", "boot_sun_body"}
+        unknown = sorted(set(self.agent) - known)
+        if unknown:
+            raise ConfigError(f"unknown agent key {unknown[0]!r}; expected: {sorted(known)}")
+        for k, v in self.agent.items():
+            if k == "rule":
+                if not isinstance(v, str):
+                    raise ConfigError(f"agent.rule {v!r}; expected a string")
+            elif k == "partner":
+                if v is not None and (not isinstance(v, int) or isinstance(v, bool)):
+                    raise ConfigError(f"agent.partner {v!r}; expected null or a sail id")
+            elif k == "k_neighbours":
+                if not isinstance(v, int) or isinstance(v, bool):
+                    raise ConfigError(f"agent.k_neighbours {v!r}; expected a whole number")
+            elif not isinstance(v, int | float) or isinstance(v, bool) or not v >= 0.0:
+                raise ConfigError(f"agent.{k} {v!r}; expected a number ≥ 0")
+        return AgentConfig(**{"step_deg": self.step_deg, **self.agent})
 
     def _check_firefly(self) -> None:
         def bad(key: str, expected: str) -> ConfigError:
@@ -164,6 +218,12 @@ class FlightSoftware:
         self.hb = HeartbeatMonitor()
         self.act = ActuatorDriver()
         self.behaviours = Behaviours(config.behaviour, config.theta_deg, config.tolerance_deg)
+        self.agent: SailAgent | None = None
+        self.agent_last: AgentStep | None = None
+        self._fed_ns: dict[int, int] = {}  # neighbour id → its last_seen_ns given the agent
+        if config.behaviour == "agent":
+            self.agent = SailAgent(config.agent_config(),
+                                   seed=config.firefly_seed * 1000 + config.firefly_node_id)
         self.boot_ns: int | None = None
         self.last_step_ns: int | None = None
         self.last_turn_ns: int | None = None
@@ -206,14 +266,81 @@ class FlightSoftware:
         act_ok = self.hb.health("ACT_Heartbeat", now, self.boot_ns) is not Health.FAILED
         return sun_ok and act_ok and not self.act.status.fault
 
+    def _lost(self, now: int | None) -> str:
+        lost = []
+        if self.sun.health(now, self.boot_ns) is Health.FAILED:
+            lost.append("sunsensor")
+        if self.hb.health("ACT_Heartbeat", now, self.boot_ns) is Health.FAILED:
+            lost.append("actuator")
+        if self.act.status.fault:
+            lost.append("actuator fault")
+        return ", ".join(lost)
+
+    def _contacts(self) -> tuple[Contact, ...]:
+        """The neighbours measured since the last step: bearing from the flash's α, β in
+        the sensor frame, range √(I/E) from the calibrated irradiance (its σ: the agent's
+        LED-ranging model of the flash chain). A neighbour is given once per new message
+        heard from it, so the agent's trackers see each measurement once."""
+        if self.firefly is None:
+            return ()
+        out = []
+        for ident, n in sorted(self.firefly.neighbours().items()):
+            if n.range_m is None or self._fed_ns.get(ident) == n.last_seen_ns:
+                continue
+            self._fed_ns[ident] = n.last_seen_ns
+            out.append(Contact(ident, ContactKind.SAIL, n.range_m,
+                               sun_body_from_fix(SunFix(n.alpha_deg, n.beta_deg))))
+        return tuple(out)
+
+    def _agent_step(self, fresh: SunRecord | None, now: int | None,
+                    started: bool) -> Decision:
+        """One Sail Agent step from what the devices gave; as a Decision for the loop."""
+        assert self.agent is not None
+        self.agent_last = None
+        if now is None:
+            return Decision(Turn.NONE, Layer.NONE, Mode.BOOT, "no sail time yet")
+        ok = self._devices_ok(now)
+        if not started and ok:
+            return Decision(Turn.NONE, Layer.WAIT, Mode.WAIT, "before start")
+        sun = None
+        if fresh is not None and fresh.valid:
+            sun = SunFix(fresh.alpha_deg, fresh.beta_deg, fresh.sun_distance_au)
+        st = self.agent.step(Senses(now, sun, self._contacts(), ok, "" if ok
+                                    else self._lost(now)))
+        self.agent_last = st
+        mode = Mode.SAFE if st.state is AgentState.SAFE else Mode.TRACK
+        return Decision(st.turn, Layer.SAFE if st.layer is AgentLayer.SAFE else Layer.NONE,
+                        mode, st.reason)
+
+    def _agent_report(self) -> list[can.Message]:
+        a, st = self.agent, self.agent_last
+        if a is None or st is None:
+            return []
+        near = a.nearest()
+        target = a.trial.target
+        names = [c.name for c in a.config.configurations]
+        return [self.codec.encode(
+            "FSW_Agent", State=int(st.state), Layer=int(st.layer),
+            Config=names.index(st.config) if st.config in names else 15,
+            Rule=int(a.config.rule == "knn"),
+            Turn=int(st.turn), Tracks=min(15, len(a.tracks)),
+            TargetId=target if target is not None and 0 <= target < 255 else 255,
+            NearestId=near[0] if near is not None and 0 <= near[0] < 255 else 255,
+            NearestRange_m=min(65535.0, max(0.0, near[1])) if near is not None else 65535.0)]
+
     def _step(self, record: SunRecord | None) -> list[can.Message]:
         now = self.clock.sail_time_ns
         fresh = record if self.sun.health(now, self.boot_ns) in (Health.FRESH,
                                                                   Health.UNKNOWN) else None
         started = (now is not None and self.boot_ns is not None
                    and now - self.boot_ns >= self.config.start_s * NS)
-        d = self.behaviours.decide(Inputs(fresh, self._devices_ok(now), started,
-                                          self.config.step_deg))
+        if self.agent is not None:
+            d = self._agent_step(fresh, now, started)
+            step_deg = self.agent.config.step_deg
+        else:
+            d = self.behaviours.decide(Inputs(fresh, self._devices_ok(now), started,
+                                              self.config.step_deg))
+            step_deg = self.config.step_deg
         # At most one turning per second of sail time (the paper's constraint).
         if d.turn is not Turn.NONE and now is not None and self.last_turn_ns is not None \
                 and now - self.last_turn_ns < NS:
@@ -226,8 +353,12 @@ class FlightSoftware:
             self.steps = [*self.steps[-self.keep_steps + 1:], StepLog(now, d, fresh)]
         valid = fresh is not None and fresh.valid
         dist = fresh.sun_distance_au if valid and fresh is not None else None
+        # The agent's layers (AgentLayer: 5 safe, 7 avoid, 8 attract, 9 explore) share the
+        # Behaviour signal with the fixed behaviours' (Layer: 0 … 6).
+        behaviour = int(self.agent_last.layer) if self.agent_last is not None else int(
+            d.layer if d.layer is not Layer.NONE else 0)
         return [
-            self.codec.encode("ACT_TurnCmd", Turn=int(d.turn), Step_deg=self.config.step_deg),
+            self.codec.encode("ACT_TurnCmd", Turn=int(d.turn), Step_deg=step_deg),
             self.codec.encode(
                 "FSW_Estimates",
                 Mode=int(self.mode),
@@ -237,8 +368,9 @@ class FlightSoftware:
                 LastTurn=int(d.turn),
                 ThetaValid=int(valid),
                 DistValid=int(dist is not None),
-                Behaviour=int(d.layer if d.layer is not Layer.NONE else 0),
+                Behaviour=behaviour,
             ),
+            *self._agent_report(),
         ]
 
     def _boot_commands(self) -> list[can.Message]:

@@ -281,6 +281,115 @@ def _signal(pid: int, sig: int) -> None:
         os.kill(pid, sig)
 
 
+def in_view_counts(pos_m: Any, e3: Any, half_angle_deg: float, range_m: float) -> Any:
+    """How many other sails each sail has inside its flash receiver's field: within
+    ``half_angle_deg`` of its body +e3 (the sun sensor's axis) and closer than ``range_m``.
+    ``pos_m`` (N, 3) and ``e3`` (N, 3, unit) inertial; returns (N,) integers."""
+    import numpy as np
+
+    rel = pos_m[None, :, :] - pos_m[:, None, :]  # rel[i, j]: from sail i to sail j
+    dist = np.linalg.norm(rel, axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    cos = np.einsum("ijk,ik->ij", rel, e3) / np.where(np.isfinite(dist), dist, 1.0)
+    seen = (dist < range_m) & (cos >= math.cos(math.radians(half_angle_deg)))
+    return seen.sum(axis=1)
+
+
+class SwarmMetrics:
+    """The swarm's group metrics (hil.groups) on the truth of every frame: the telemetry's
+    ``group_*`` columns and summary.json's ``group`` block. Sails only; the first ball
+    counts for sail–ball collisions (its radius plus half the collision distance)."""
+
+    COLUMNS = ("group_groups_n", "group_share", "group_radius_m", "group_speed_m_s",
+               "group_nn_min_m", "group_nn_mean_m", "group_contacts_n", "group_collisions_n",
+               "group_in_view_n")
+
+    def __init__(self, sail_names: list[str], swarm: dict[str, Any],
+                 ball: tuple[str, float] | None) -> None:
+        from hil.groups import CollisionCounter
+
+        self.names = list(sail_names)
+        self.cfg = dict(swarm)
+        self.ball = ball
+        self.collisions = CollisionCounter(len(self.names), float(swarm["collision_m"]))
+        self.ball_collisions = CollisionCounter(
+            2, (ball[1] if ball else 1.0) + 0.5 * float(swarm["collision_m"]))
+        self.times_ns: list[int] = []
+        self.share: list[float] = []
+        self.groups: list[int] = []
+        self.min_nn_m = math.inf
+        self.in_view_sum = 0.0
+        self.frames = 0
+        self.last: dict[str, Any] = {}
+
+    def update(self, t: Any) -> tuple[dict[str, Any], dict[str, int]]:
+        """One truth frame: the swarm's row values and each sail's in-view count."""
+        import numpy as np
+
+        from envsim.physics import local_frame
+        from hil.groups import group_metrics
+
+        by_name = {b.name: b for b in t.bodies}
+        if len(self.names) < 2 or any(n not in by_name for n in self.names):
+            return {}, {}
+        bodies = [by_name[n] for n in self.names]
+        pos = np.array([b.pos_m for b in bodies], dtype=np.float64)
+        vel = np.array([b.vel_m_s for b in bodies], dtype=np.float64)
+        nl = np.array([b.normal_local for b in bodies], dtype=np.float64)
+        s_hat, t_hat, h_hat = local_frame(pos)
+        e3 = nl[:, :1] * s_hat + nl[:, 1:2] * t_hat + nl[:, 2:3] * h_hat
+        m = group_metrics(pos, float(self.cfg["link_m"]), float(self.cfg["collision_m"]), vel)
+        self.collisions.update(pos)
+        if self.ball is not None and self.ball[0] in by_name:
+            bp = np.array(by_name[self.ball[0]].pos_m, dtype=np.float64)
+            near = int(np.argmin(np.linalg.norm(pos - bp, axis=-1)))
+            self.ball_collisions.update(np.array([bp, pos[near]]))
+        view = in_view_counts(pos, e3, float(self.cfg["view_half_angle_deg"]),
+                              float(self.cfg["view_range_m"]))
+        self.times_ns.append(int(t.sim_time_ns))
+        self.share.append(float(m.largest_share))
+        self.groups.append(int(m.n_groups))
+        self.min_nn_m = min(self.min_nn_m, float(m.nn_min_m))
+        self.in_view_sum += float(view.mean()) / (len(self.names) - 1)
+        self.frames += 1
+        row = {"group_groups_n": int(m.n_groups), "group_share": float(m.largest_share),
+               "group_radius_m": float(m.largest_radius_m),
+               "group_speed_m_s": float(m.largest_speed_m_s),
+               "group_nn_min_m": float(m.nn_min_m), "group_nn_mean_m": float(m.nn_mean_m),
+               "group_contacts_n": int(m.in_contact),
+               "group_collisions_n": self.collisions.events}
+        self.last = row
+        return row, {n: int(v) for n, v in zip(self.names, view.tolist(), strict=True)}
+
+    def summary(self) -> dict[str, Any]:
+        """summary.json's ``group`` block."""
+        import numpy as np
+
+        from hil.groups import time_to_aggregate
+
+        t_agg = time_to_aggregate(np.array(self.times_ns, dtype=np.int64),
+                                  np.array(self.share)) if self.times_ns else None
+        first = self.times_ns[0] if self.times_ns else 0
+        return {
+            "sails": len(self.names), **{k: self.cfg[k] for k in sorted(self.cfg)},
+            "frames": self.frames,
+            "final_share": self.last.get("group_share"),
+            "final_groups": self.last.get("group_groups_n"),
+            "final_radius_m": self.last.get("group_radius_m"),
+            "final_nn_mean_m": self.last.get("group_nn_mean_m"),
+            "final_nn_min_m": self.last.get("group_nn_min_m"),
+            "min_nn_m": self.min_nn_m if self.frames else None,
+            "max_share": max(self.share) if self.share else None,
+            "collisions": self.collisions.events,
+            "collision_pairs": [[self.names[a], self.names[b]]
+                                for a, b in sorted(self.collisions.pairs)],
+            "ball_collisions": self.ball_collisions.events if self.ball else None,
+            "aggregate_s": None if t_agg is None else (t_agg - first) / 1e9,
+            # the mean share of the other sails inside each sail's flash receiver's field
+            "in_view_share": self.in_view_sum / self.frames if self.frames else None,
+        }
+
+
 @dataclass
 class Recorder:
     """Writes what the run produces as it comes: telemetry, candump logs, events."""
@@ -294,6 +403,7 @@ class Recorder:
     _tele_file: Any = None
     _dumps: dict[str, IO[str]] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    swarm: SwarmMetrics | None = None  # with ≥ 2 sails: the group_* columns
 
     TELEMETRY_FIELDS = (
         "sim_time_ns", "body", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s",
@@ -305,7 +415,8 @@ class Recorder:
         if self.telemetry:
             self._tele_file = (self.out / "telemetry.csv").open("w", newline="", buffering=1)
             self._tele = csv.writer(self._tele_file)
-            self._tele.writerow(self.TELEMETRY_FIELDS)
+            self._tele.writerow(self.TELEMETRY_FIELDS
+                                + (SwarmMetrics.COLUMNS if self.swarm else ()))
         if self.candump:
             (self.out / "can").mkdir(exist_ok=True)
             for name in self.sail_names:
@@ -315,15 +426,23 @@ class Recorder:
 
     def truth(self, t: Any) -> None:
         with self._lock:
+            row, view = self.swarm.update(t) if self.swarm else ({}, {})
             if self._tele is None:
                 return
             for b in t.bodies:
+                extra: list[str] = []
+                if self.swarm is not None:
+                    # the swarm's figures on every sail's row, the ball's left empty; the
+                    # in-view count is the sail's own
+                    vals = {**row, "group_in_view_n": view.get(b.name, "")} \
+                        if b.name in view else {}
+                    extra = [repr(vals[c]) if c in vals else "" for c in SwarmMetrics.COLUMNS]
                 self._tele.writerow([
                     t.sim_time_ns, b.name, *(repr(x) for x in b.pos_m),
                     *(repr(x) for x in b.vel_m_s), *(repr(x) for x in b.normal_local),
                     repr(b.theta_deg), repr(b.cone_deg), repr(b.drag_m_s2), repr(b.lift_m_s2),
                     b.turning, int(b.sun_visible), repr(b.sun_alpha_deg), repr(b.sun_beta_deg),
-                    repr(b.irradiance_w_m2),
+                    repr(b.irradiance_w_m2), *extra,
                 ])
             self._tele_file.flush()
 
@@ -398,6 +517,7 @@ class Run(Launcher):
         self.tick_ns = -1
         self.session: Any = None
         self.modes: dict[str, int] = {}
+        self.agent_tally: dict[str, dict[str, Any]] = {}  # FSW_Agent per sail (behaviour agent)
         self.restart_count = 0
         self._wake: threading.Condition | None = None
         self._alive: set[str] = set()
@@ -651,6 +771,8 @@ class Run(Launcher):
             self.recorder.can_line(channel, format_log_line(msg, channel))
             if msg.arbitration_id == 0x410 and not msg.is_error_frame:
                 self._on_estimates(channel, msg)
+            elif msg.arbitration_id == 0x412 and not msg.is_error_frame:
+                self._on_agent(channel, msg)
             for fn in self.can_listeners:
                 fn(channel, msg)
         self._last_seq[channel] = last
@@ -685,6 +807,22 @@ class Run(Launcher):
                         del self.pending_estimates[k]
                 return
             self._match_estimates(truth, channel, sig)
+
+    def _on_agent(self, channel: str, msg: Any) -> None:
+        # The Sail Agent's step report: which layer won and in which state, tallied per sail.
+        try:
+            sig = self._fsw_agent.decode(bytes(msg.data), decode_choices=True)
+        except Exception:
+            return
+        if not isinstance(sig, dict):
+            return
+        tally = self.agent_tally.setdefault(channel, {"steps": 0, "turnings": 0, "layers": {},
+                                                      "states": {}})
+        tally["steps"] += 1
+        tally["turnings"] += str(sig["Turn"]) != "NONE"
+        for key, name in (("layers", "Layer"), ("states", "State")):
+            v = str(sig[name])
+            tally[key][v] = tally[key].get(v, 0) + 1
 
     def _match_estimates(self, truth: Any, channel: str, sig: dict[str, Any]) -> None:
         body = next((b for b in truth.bodies if b.name == channel), None)
@@ -722,11 +860,20 @@ class Run(Launcher):
                 self.events("fault_injected", id=fid, **f.describe())
             self._inject_log.clear()
         outputs = self.sc.data["outputs"]
-        self.recorder = Recorder(self.out, [s["name"] for s in self.sc.sails],
-                                 telemetry=outputs["telemetry"], candump=outputs["candump"])
+        sails = [s["name"] for s in self.sc.sails]
+        balls = self.sc.data["ball"]
+        sw = dict(self.sc.data["swarm"])
+        on = sw.pop("metrics")
+        if on == "auto":
+            on = "on" if any(s["fsw"]["behaviour"] == "agent" for s in self.sc.sails) else "off"
+        swarm = SwarmMetrics(sails, sw, (balls[0]["name"], float(balls[0]["radius_m"]))
+                             if balls else None) if on == "on" and len(sails) >= 2 else None
+        self.recorder = Recorder(self.out, sails, telemetry=outputs["telemetry"],
+                                 candump=outputs["candump"], swarm=swarm)
         self.recorder.open()
         self._last_seq: dict[str, int] = {}
         self._fsw_estimates = load_database().get_message_by_name("FSW_Estimates")
+        self._fsw_agent = load_database().get_message_by_name("FSW_Agent")
         self._au_m = get_constants(self.sc.data["run"]["constants"]).au_m
         self.last_sim_ns = 0
         self.run_id = new_run_id()
@@ -1002,6 +1149,10 @@ class Run(Launcher):
             "faults": self._fault_summary(),
             "process_restarts": self.restart_count,
             "final": final,
+            # the swarm's group metrics on the truth (hil.groups; [swarm] of the scenario)
+            "group": self.recorder.swarm.summary() if self.recorder.swarm else None,
+            # the Sail Agent's FSW_Agent reports: steps, turnings, winning layers, states
+            "agent": {k: self.agent_tally[k] for k in sorted(self.agent_tally)} or None,
             "estimate_errors": {
                 name: {"theta_deg": stats(self.theta_errors.get(name, [])),
                        "sun_distance_au": stats(self.dist_errors.get(name, []))}

@@ -15,9 +15,13 @@ Sections::
     [[ball]]       name, r_au, phase_deg, radius_m, geometric_albedo
     [[sail]]       name, r_au, phase_deg, theta_deg, turn_step_deg, reflectivity,
                    clock_offset_s, clock_drift_ppm, devices = [...],
-                   [sail.fsw] behaviour, theta_deg, start_s ...,
+                   [sail.fsw] behaviour, theta_deg, start_s ..., [sail.fsw.agent]
+                   rule, k_neighbours, radii (behaviour "agent"),
                    [sail.sunsensor], [sail.actuator], [sail.clock], [sail.led], [sail.stereo]
                    device parameters
+    [swarm]        metrics (auto | on | off), link_m, collision_m, view_half_angle_deg,
+                   view_range_m: the group
+                   metrics (hil.groups) the recorder writes as group_* columns
     [outputs]      candump, telemetry, report, mcap, mcap_images
     [[fault]]      kind, bus | sail, start_s, end_s | duration_s, seed, parameters
                    (the catalogue and each kind's parameters: hil.faults)
@@ -102,7 +106,36 @@ def _name(default: str | None = None) -> Field:
 FLOAT = (int, float)
 DEVICE_KINDS = ("sunsensor", "actuator", "clock", "led", "stereo")
 DEFAULT_DEVICES = ("sunsensor", "actuator", "clock")
-BEHAVIOURS = ("hold-theta", "sun-track", "edge-on")
+BEHAVIOURS = ("hold-theta", "sun-track", "edge-on", "agent")
+# The Sail Agent's settings ([sail.fsw.agent]; flightsw.agent.AgentConfig), defaults from
+# hil.grouping_study.StudyConfig: its spheres, spacing and neighbours.
+AGENT_SCHEMA: dict[str, Any] = {
+    "rule": _choice("knn", "closest"),
+    "k_neighbours": _f(int, 4, 1, 32, unit="neighbours the knn rule attracts to"),
+    "attract_radius_m": _f(FLOAT, 8000.0, 0.0, 1e6, lo_open=True, unit="m, attraction sphere"),
+    "close_radius_m": _f(FLOAT, 100.0, 0.0, 1e6, lo_open=True, unit="m, close sphere (avoid)"),
+    "spacing_m": _f(FLOAT, 250.0, 0.0, 1e6, lo_open=True, unit="m, the knn rule's spacing"),
+    "eval_s": _f(FLOAT, 30.0, 1.0, 1e5, unit="s, the reward rule's judging time"),
+    "explore_dwell_s": _f(FLOAT, 600.0, 1.0, 1e6, unit="s, a tack kept with nothing in view"),
+    "track_timeout_s": _f(FLOAT, 900.0, 1.0, 1e6,
+                          unit="s of sail time a contact is kept without a new range (a "
+                               "neighbour is re-measured once per message heard from it)"),
+    "replan_s": _f(FLOAT, 10.0, 1.0, 1e5, unit="s between the knn rule's choices"),
+}
+# Swarm metrics (hil.groups) the recorder computes from the truth every frame.
+SWARM_SCHEMA: dict[str, Any] = {
+    # auto: on when some sail's behaviour is "agent" (and there are ≥ 2 sails)
+    "metrics": _choice("auto", "on", "off"),
+    "link_m": _f(FLOAT, 500.0, 0.0, 1e9, lo_open=True,
+                 unit="m: two sails closer than this are linked into one group"),
+    "collision_m": _f(FLOAT, 15.0, 0.0, 1e6, lo_open=True,
+                      unit="m between sail centres that counts as a collision"),
+    "view_half_angle_deg": _f(FLOAT, 60.0, 0.0, 180.0, lo_open=True,
+                              unit="deg, the flash receiver's field about the body's +e3, "
+                                   "for the in-view metric"),
+    "view_range_m": _f(FLOAT, 8000.0, 0.0, 1e9, lo_open=True,
+                       unit="m, farthest neighbour counted in view"),
+}
 
 SUNSENSOR_SCHEMA: dict[str, Any] = {
     "rate_hz": _f(FLOAT, 1.0, 0.0, 100.0, lo_open=True, unit="Hz"),
@@ -153,6 +186,7 @@ FSW_SCHEMA: dict[str, Any] = {
                                                   "a service request with each hello; 0 none"),
     "firefly_led_w_sr": _f(FLOAT, 0.0, 0.0, 1e5, unit="W/sr, the senders' calibrated LED "
                                                       "intensity, for ranges; 0 unknown"),
+    "agent": AGENT_SCHEMA,
 }
 SAIL_SCHEMA: dict[str, Any] = {
     "name": _name(),
@@ -230,6 +264,7 @@ SCHEMA: dict[str, Any] = {
                                   unit="µs of bus time per lockstep round: an answer enters "
                                        "the bus at most this late"),
     },
+    "swarm": SWARM_SCHEMA,
     "sail": [SAIL_SCHEMA],
     "ball": [BALL_SCHEMA],
     "outputs": {
@@ -332,6 +367,21 @@ def _cross_checks(source: str, sc: dict[str, Any]) -> None:
             raise ScenarioError(source, f"sail[{i}].fsw.firefly_request_to",
                                 f"got {fsw['firefly_request_to']}; expected 0 (none) or "
                                 f"another sail's index + 1 (1 … {len(sc['sail'])}, not {i + 1})")
+        if fsw["behaviour"] == "agent":
+            need = {"sunsensor", "actuator", "clock", "led"}
+            if not need <= set(sail["devices"]) or not fsw["firefly"]:
+                raise ScenarioError(source, f"sail[{i}].fsw.behaviour",
+                                    f"'agent' with devices {sail['devices']} and firefly "
+                                    f"{str(fsw['firefly']).lower()}; expected firefly = true "
+                                    "and 'sunsensor', 'actuator', 'clock', 'led' among the "
+                                    "devices (the agent's neighbours come from the firefly "
+                                    "link)")
+            a = fsw["agent"]
+            if not a["close_radius_m"] <= a["spacing_m"] < a["attract_radius_m"]:
+                raise ScenarioError(source, f"sail[{i}].fsw.agent.spacing_m",
+                                    f"got {a['spacing_m']!r}; expected close_radius_m "
+                                    f"({a['close_radius_m']:g}) ≤ spacing_m < "
+                                    f"attract_radius_m ({a['attract_radius_m']:g})")
         if fsw["read_flashes"] and "sunsensor" not in sail["devices"]:
             raise ScenarioError(source, f"sail[{i}].fsw.read_flashes",
                                 f"true, but the sail's devices are {sail['devices']}; "

@@ -386,3 +386,104 @@ def test_light_that_began_first_aborts_the_sequence_with_led_off() -> None:
     out = link_second(sail, fsw, t0 + (s_tx + 2) * NS, [(30.0, other)])
     rep = link_report(out)
     assert (rep["TxAborted"], rep["TxCompleted"]) == (1, 0)
+
+
+# ---- the Sail Agent in the flight software (behaviour "agent") --------------------------
+
+
+def make_agent(**kw: object) -> FlightSoftware:
+    cfg = {"dbc": str(dbc_path()), "behaviour": "agent", "firefly": True,
+           "firefly_hello_s": 0.0, "firefly_led_w_sr": 4.0, **kw}
+    return FlightSoftware(Config.from_dict(cfg))
+
+
+def decoded(out: list[can.Message], frame_id: int) -> list[dict[str, Any]]:
+    codec = Codec(dbc_path())
+    got = []
+    for m in out:
+        if m.arbitration_id == frame_id:
+            rx = codec.decode(m)
+            assert rx.ok
+            got.append(rx.signals)
+    return got
+
+
+def test_agent_config_is_checked_with_the_key() -> None:
+    base = {"dbc": "x", "behaviour": "agent", "firefly": True}
+    with pytest.raises(ConfigError, match="firefly"):
+        Config.from_dict({**base, "firefly": False})
+    with pytest.raises(ConfigError, match="'radius'"):
+        Config.from_dict({**base, "agent": {"radius": 3.0}})
+    with pytest.raises(ConfigError, match="rule 'nearest'"):
+        Config.from_dict({**base, "agent": {"rule": "nearest"}})
+    with pytest.raises(ConfigError, match="close_radius_m"):
+        Config.from_dict({**base, "agent": {"close_radius_m": 9000.0}})
+    with pytest.raises(ConfigError, match=r"agent\.eval_s"):
+        Config.from_dict({**base, "agent": {"eval_s": "long"}})
+    with pytest.raises(ConfigError, match="behaviour is 'edge-on'"):
+        Config.from_dict({**base, "behaviour": "edge-on", "agent": {"rule": "knn"}})
+    # The agent's step is the sail's turning step unless its table sets one.
+    assert Config.from_dict({**base, "step_deg": 2.0}).agent_config().step_deg == 2.0
+    assert Config.from_dict({**base, "agent": {"step_deg": 0.5}}).agent_config().step_deg \
+        == 0.5
+
+
+def test_agent_steps_once_per_sun_record_and_reports_its_layer() -> None:
+    fsw, sail = make_agent(step_deg=2.0), Sail()
+    layers, turns = [], []
+    for t in range(1, 40):
+        # the sun at 30° in the sensor: the sail faces it, nothing else in view
+        out = second(sail, fsw, 100 + t, 30.0)
+        (cmd,) = decoded(out, 0x0B0)
+        (est,) = decoded(out, 0x410)
+        (ag,) = decoded(out, 0x412)
+        assert cmd["Step_deg"] == 2.0 and int(cmd["Turn"]) == int(ag["Turn"])
+        assert est["Behaviour"] == ag["Layer"] == 9  # explore
+        assert ag["State"] == 1 and ag["Rule"] == 1 and ag["Tracks"] == 0
+        assert ag["NearestId"] == 255 and ag["NearestRange_m"] == 65535
+        layers.append(ag["Layer"])
+        turns.append(int(cmd["Turn"]))
+    assert set(layers) == {9}
+    # explore holds coast (edge-on) with nothing in view: from a 30° sun it turns away
+    assert turns[0] != int(Turn.NONE)
+
+
+def test_a_neighbour_heard_in_the_light_becomes_the_agents_contact() -> None:
+    fsw, sail = make_agent(), Sail()
+    t0 = 700 * NS
+    msg = Message(2, BROADCAST, MsgType.DATA, b"\x02", seq=1)
+    start = t0 + 5 * NS + 50_000_000
+    ivs = [(start + k * 300_000_000, start + (k + 1) * 300_000_000)
+           for k, b in enumerate(encode_symbols(msg)) if b]
+    reports = []
+    for s in range(0, 35):
+        out = link_second(sail, fsw, t0 + s * NS, [(-45.0, ivs)])
+        out += feed(fsw, [sail.heartbeat("ACT_Heartbeat", 3)])
+        out += feed(fsw, sail.sun(20.0, t_us=(t0 // 1000 + s * 1_000_000)))
+        reports += decoded(out, 0x412)
+    assert len(reports) >= 34  # one per control step
+    r_true = math.sqrt(4.0 / 10 ** (LIT_DBW / 10))  # √(I/E), 5 km
+    last = reports[-1]
+    assert (last["Tracks"], last["NearestId"]) == (1, 2)
+    assert last["NearestRange_m"] == pytest.approx(r_true, rel=0.05)
+    assert last["Layer"] == 8  # attract: a sail inside the 8 km attraction sphere
+    assert reports[0]["Tracks"] == 0 and reports[0]["Layer"] == 9
+    assert fsw.agent is not None
+    (tr,) = fsw.agent.tracks.values()
+    # the bearing: α = −45° in the sensor frame, so the contact is in the sail's −e1 half
+    assert tr.updates == 1  # one message heard: one measurement, not one per step
+
+
+def test_agent_goes_safe_only_when_a_device_is_lost() -> None:
+    fsw, sail = make_agent(), Sail()
+    for t in range(1, 6):
+        (ag,) = decoded(second(sail, fsw, t, 10.0), 0x412)
+        assert ag["State"] != 3
+    # the sun sensor falls silent: the flight software steps on the beacon, then SAFE
+    states = []
+    for t in range(6, 20):
+        for ag in decoded(second(sail, fsw, t, None), 0x412):
+            states.append(ag["State"])
+    assert states[-1] == 3 and 3 in states
+    (est,) = decoded(second(sail, fsw, 20, None), 0x410)
+    assert est["Mode"] == int(Mode.SAFE) and est["Behaviour"] == 5
