@@ -1007,7 +1007,10 @@ class Run(Launcher):
             self.recorder.close()
             self.write_summary()
             if self.mcap is not None:  # after the summary: it is attached to the file
-                self.mcap.close(run_dir=self.out)
+                try:
+                    self.mcap.close(run_dir=self.out)
+                except HilError as exc:  # the file is closed and readable up to the error
+                    self.events("mcap_error", error=str(exc))
             self.events.close()
             self.finished.set()
         return 0 if self.outcome == "finished" else 1
