@@ -626,10 +626,7 @@ def _cf_codes(out: np.ndarray, lam: np.ndarray, sel: np.ndarray, n: int, z: np.n
         s = math.sqrt(s2)
         skew = lk / (s2 * s)
         kurt = lk / (s2 * s2)
-        zk = z[k]
-        z2 = zk * zk
-        w = (zk + skew * (z2 - 1.0) * (1.0 / 6.0) + kurt * zk * (z2 - 3.0) * (1.0 / 24.0)
-             - skew * skew * zk * (2.0 * z2 - 5.0) * (1.0 / 36.0))
+        w = _cornish_fisher(z[k], skew, kurt)
         scratch[k] = min(max(math.floor((lk + s * w) * inv_gain + bias + 0.5), 0.0), adc_max)
     for k in range(n):
         out[sel[k]] = scratch[k]
@@ -652,10 +649,7 @@ def _cf_span(flat: np.ndarray, start: int, mean: np.ndarray, m0: int, n: int,
         s = math.sqrt(s2)
         skew = lk / (s2 * s)
         kurt = lk / (s2 * s2)
-        zk = z[k]
-        z2 = zk * zk
-        w = (zk + skew * (z2 - 1.0) * (1.0 / 6.0) + kurt * zk * (z2 - 3.0) * (1.0 / 24.0)
-             - skew * skew * zk * (2.0 * z2 - 5.0) * (1.0 / 36.0))
+        w = _cornish_fisher(z[k], skew, kurt)
         dn = min(max(math.floor((lk + s * w) * inv_gain + bias + 0.5), 0.0), adc_max)
         top += dn >= adc_max
         dst[k] = np.uint16(dn)
