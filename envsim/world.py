@@ -557,6 +557,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         pub_clock = publisher(clock_key(run), express=True)
         pub_truth = publisher(key(run, "truth"))
         pub_status = publisher(key(run, "world", "status"))
+        # "I am waiting before frame t": the bench does what must land between two frames
+        # (a process fault), then releases t.
+        pub_held = publisher(key(run, "ctl", "held"), express=True)
         pub_sense = {s.name: publisher(key(run, "sense", s.name, "sunsensor"), express=True)
                      for s in cfg.sails if "sunsensor" in s.devices}
 
@@ -651,6 +654,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             t = world.t_ns
             with box.cond:
                 guard = time.monotonic() + HOLD_LIMIT_S
+                if t in box.holds:
+                    pub_held.put(t.to_bytes(8, "little", signed=True))
                 while t in box.holds and not stop.is_set():
                     if time.monotonic() > guard:
                         holds_expired += 1

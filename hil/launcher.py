@@ -513,6 +513,11 @@ class Run(Launcher):
         self._pending_inject: list[tuple[int, Any]] = []
         self._inject_log: list[tuple[int, Any]] = []
         self._restarts: list[tuple[int, str, int]] = []
+        # Frames the world is held before, with how many reasons each (a restart that must
+        # be up; a process fault that must land between two frames), and the latter apart.
+        self._holds: collections.Counter[int] = collections.Counter()
+        self._fences: collections.Counter[int] = collections.Counter()
+        self._to_release: list[tuple[int, int]] = []
         self._down_since: dict[str, int] = {}
         self.tick_ns = -1
         self.session: Any = None
@@ -575,17 +580,55 @@ class Run(Launcher):
 
     def _send_hold(self, f: Any) -> None:
         """Ask the world to wait before the frame after a restart is due, until the
-        restarted process is up (released in :meth:`_do_restarts`)."""
+        restarted process is up (released in :meth:`_do_restarts`); and before the frame in
+        which a process fault starts (or a pause ends), until the signal is sent (released
+        from the run's loop once the world says it waits: :meth:`_on_held`).
+
+        A process signalled on the frame's tick instead would race the frame: a sensor
+        killed "at 33 s" might or might not get its 33-s exposure out first. Held, the
+        frame before is complete (lockstep: the world had every actuation of it, so every
+        record it was made from) and the frame's exposure is not yet rendered."""
+        from hil.faults import ProcessFault
+
+        if self.session is None:
+            return
+        due = self._restart_due(f)
+        if due is not None:
+            self._hold(due + self._frame_ns())
+        if isinstance(f, ProcessFault):
+            frame = self._frame_ns()
+            ends = [f.end_ns] if f.kind == "pause" and f.end_ns is not None else []
+            for t in [f.start_ns, *ends]:
+                t = -(-int(t) // frame) * frame  # the first frame at or after t
+                self._fences[t] += 1
+                self._hold(t)
+
+    def _hold(self, t_ns: int) -> None:
         import zenoh
 
         from envsim.wire import key
 
-        due = self._restart_due(f)
-        if due is None or self.session is None:
-            return
-        self.session.put(key(self.run_id, "ctl", "hold"),
-                         (due + self._frame_ns()).to_bytes(8, "little", signed=True),
+        self._holds[t_ns] += 1
+        self.session.put(key(self.run_id, "ctl", "hold"), t_ns.to_bytes(8, "little", signed=True),
                          congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def _on_held(self, t: int) -> None:
+        """The world waits before frame ``t``: do the faults due by then (the tick that
+        follows finds them done), and let the run's loop release the frame."""
+        self._on_tick(t)
+        with self._fault_lock:
+            n = self._fences.pop(t, 0)
+            if n:
+                self._to_release.append((t, n))
+        if n and self._wake is not None:
+            with self._wake:
+                self._wake.notify_all()
+
+    def _do_releases(self) -> None:
+        with self._fault_lock:
+            todo, self._to_release = self._to_release, []
+        for t, n in todo:
+            self._release(t, n)
 
     def _frame_ns(self) -> int:
         return int(self.sc.data["run"]["frame_ms"]) * 1_000_000
@@ -703,11 +746,18 @@ class Run(Launcher):
                     return ok
                 cond.wait(0.1)
 
-    def _release(self, t_ns: int) -> None:
+    def _release(self, t_ns: int, reasons: int = 1) -> None:
+        """Drop ``reasons`` of the world's hold before frame ``t_ns``; with none left, the
+        world goes on."""
         import zenoh
 
         from envsim.wire import key
 
+        with self._fault_lock:
+            self._holds[t_ns] -= reasons
+            if self._holds[t_ns] > 0:
+                return
+            del self._holds[t_ns]
         if self.session is not None:
             self.session.put(key(self.run_id, "ctl", "release"),
                              t_ns.to_bytes(8, "little", signed=True),
@@ -926,8 +976,16 @@ class Run(Launcher):
                         return
                     self._on_tick(t)
 
+                def on_held(sample: Any) -> None:
+                    payload = bytes(sample.payload)
+                    if len(payload) != 8:
+                        self.events("malformed", source="world")
+                        return
+                    self._on_held(int.from_bytes(payload, "little", signed=True))
+
                 subs = [
                     session.declare_subscriber(clock_key(self.run_id), on_tick),
+                    session.declare_subscriber(key(self.run_id, "ctl", "held"), on_held),
                     session.declare_subscriber(key(self.run_id, "truth"),
                                                lambda s: self._on_truth(bytes(s.payload))),
                     session.declare_subscriber(key(self.run_id, "world", "status"), on_status),
@@ -966,6 +1024,7 @@ class Run(Launcher):
                         st = self.world_status
                     if st is not None:
                         progress.update(st.sim_time_ns)
+                    self._do_releases()
                     self._do_restarts(cfg_dir, log_dir)
                     dead = self._dead_child()
                     if st is not None and st.done:

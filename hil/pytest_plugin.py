@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +69,10 @@ class Bench:
         self._cond = threading.Condition()
         self._truths: list[TruthView] = []
         self._frames: list[tuple[str, Any]] = []
+        # Each bus's time (s): its latest frame's timestamp. The bus log comes on its own
+        # path and may lag the world's truth; a wait on frames is over only once the bus
+        # itself has passed its end.
+        self._bus_time: dict[str, float] = {}
         self._events: list[dict[str, Any]] = []
         run.truth_listeners.append(self._on_truth)
         run.can_listeners.append(self._on_can)
@@ -97,6 +101,7 @@ class Bench:
     def _on_can(self, channel: str, msg: Any) -> None:
         with self._cond:
             self._frames.append((channel, msg))
+            self._bus_time[channel] = max(self._bus_time.get(channel, 0.0), msg.timestamp)
             self._cond.notify_all()
 
     @property
@@ -105,15 +110,23 @@ class Bench:
         with self._cond:
             return self._truths[-1].sim_time_s if self._truths else 0.0
 
-    def _wait(self, done: Callable[[], Any], until_sim_s: float, what: str) -> Any:
+    def _now(self, channels: Iterable[str] | None) -> float:
+        """The sim time (s) everything that a wait looks at has reached: the world's truth
+        and the given buses (None: every bus heard from so far). Under the caller's lock."""
+        now = self._truths[-1].sim_time_s if self._truths else 0.0
+        if channels is None:
+            return min([now, *self._bus_time.values()])
+        return min([now, *(self._bus_time.get(ch, 0.0) for ch in channels)])
+
+    def _wait(self, done: Callable[[], Any], until_sim_s: float, what: str,
+              channels: Iterable[str] | None = None) -> Any:
         guard = time.monotonic() + WALL_GUARD_S
         with self._cond:
             while True:
                 got = done()
                 if got is not None:
                     return got
-                now = self._truths[-1].sim_time_s if self._truths else 0.0
-                if now > until_sim_s:
+                if self._now(channels) > until_sim_s:
                     raise BenchTimeout(f"{what}: not seen by sim time {until_sim_s:.3f} s")
                 if self.run.finished.is_set():
                     raise BenchTimeout(f"{what}: the run ended first ({self.run.outcome}"
@@ -150,7 +163,8 @@ class Bench:
                                                                or predicate(m))]
             return hits if len(hits) >= count else None
 
-        hits: list[Any] = self._wait(find, until, f"{count} × id {arbitration_id:#x} on {channel}")
+        hits: list[Any] = self._wait(find, until, f"{count} × id {arbitration_id:#x} on {channel}",
+                                     [channel])
         return hits
 
     # -- faults ------------------------------------------------------------------------------
@@ -210,7 +224,7 @@ class Bench:
             return None
 
         name = getattr(mode, "name", str(mode))
-        found: float = self._wait(find, t0 + within_sim_s, f"{sail} in mode {name}")
+        found: float = self._wait(find, t0 + within_sim_s, f"{sail} in mode {name}", [sail])
         return found
 
     def stop(self) -> None:

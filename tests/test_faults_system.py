@@ -9,6 +9,8 @@ GenMsgCycleTime 1000 ms) is *failed* for the flight software once its last good 
 more than 3 cycles old (flightsw.drivers.judge), and with the sensor silent it steps on the
 clock beacon (CLK_TimeSync, 1000 ms). The last record before a death at t₀ left at
 t₀ − 1 s + 10 ms, so SAFE comes at the latest 3 cycles + 1 beacon period after t₀: 4 s.
+A killed process dies between two frames (the bench holds the world before frame t₀ until
+the signal is sent): its last record is the same, whatever the wall clock did.
 """
 
 from __future__ import annotations
@@ -99,7 +101,7 @@ def test_a_killed_sensor_is_restarted_and_the_gap_recorded(bench: Bench) -> None
     assert killed["name"] == "sail0-sunsensor" and killed["sim_time_ns"] == 33_000_000_000
     t_safe = bench.assert_mode("sail0", Mode.SAFE, after_s=33.0,
                                within_sim_s=DETECTION_BOUND_S + 0.5)
-    assert t_safe - 33.0 <= DETECTION_BOUND_S
+    assert 1.0 < t_safe - 33.0 <= DETECTION_BOUND_S
     r = bench.await_event("process_restart", within_sim_s=45.0, after_s=0.0)
     # restart due at 38 s; the world waited before frame 39 s until it was up
     assert r["up"] and r["old_exit_code"] == -signal.SIGKILL
