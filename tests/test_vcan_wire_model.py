@@ -371,6 +371,27 @@ def test_stuck_dominant_all_bus_off_then_recovery() -> None:
     assert w.fault_log[0]["kind"] == "stuck_dominant"
 
 
+def test_the_arbiter_stops_at_its_horizon_when_a_stuck_window_starts_there() -> None:
+    """A stuck window starting exactly at the horizon is an event at the horizon that
+    advancing to it does not act on: the arbiter's loop spun on it for ever (a bench run
+    with a stuck-dominant fault at a whole second froze). It must stop there, and go on
+    through the window once the horizon moves."""
+    from hil.vcan.arbiter import run_wire
+
+    w = bus("a", "b")
+    w.add_fault(FaultRule("stuck_dominant", start_ns=10 * MS, end_ns=12 * MS))
+    w.submit("a", Frame(0x100, b"\x11"), 9 * MS)
+    out: list[Delivery] = []
+    assert w.next_event_ns() is not None
+    assert run_wire(w, 10 * MS, 1 * MS, out, lambda got: False) is False
+    assert w.now_ns == 10 * MS and w.next_event_ns() == 10 * MS
+    assert [d.sender for d in frames_only(out)] == ["a"]  # sent before the window
+    w.submit("a", Frame(0x101, b"\x22"), 10 * MS)
+    assert run_wire(w, 11 * MS, 1 * MS, out, lambda got: False) is False
+    assert w.node_counters("a")[0] is NodeState.BUS_OFF
+    assert [d.frame.arbitration_id for d in frames_only(out)] == [0x100]  # none in the window
+
+
 def test_transceiver_off_neither_sends_nor_receives() -> None:
     w = bus("a", "b", "c")
     w.add_fault(FaultRule("transceiver_off", node="c", start_ns=0, end_ns=5 * MS))

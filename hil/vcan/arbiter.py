@@ -273,6 +273,30 @@ class _Route:
         self._takes.clear()
 
 
+def run_wire(model: WireModel, safe: int, quantum_ns: int, out: list[Delivery],
+             owed: Callable[[list[Delivery]], bool]) -> bool:
+    """Advance ``model`` a quantum at a time up to ``safe`` (ns), appending its deliveries
+    to ``out``, until one is ``owed`` an answer (then True) or nothing is left to do by
+    ``safe``.
+
+    The model may name an event at exactly ``safe`` that advancing to ``safe`` does not act
+    on (a stuck-dominant window that starts there): the wire is then at ``safe`` and the
+    event waits for a later horizon, rather than being asked for again and again.
+    """
+    nxt = model.next_event_ns()
+    while nxt is not None and nxt <= safe:
+        target = min(safe, max(nxt, model.now_ns) + quantum_ns)
+        if target <= model.now_ns:
+            return False
+        got = model.advance(target)
+        if got:
+            out.extend(got)
+            if owed(got):
+                return True
+        nxt = model.next_event_ns()
+    return False
+
+
 class _Bus:
     """One channel: its wire model, its tx thread and its scheduler thread."""
 
@@ -801,15 +825,7 @@ class _Bus:
                 if not behind:
                     horizon = clock.tick_ns + cfg.frame_ns if clock.ticks else 0
                     safe = min([horizon, *(p for _, p in self.idle.values())])
-                    owed = False
-                    nxt = model.next_event_ns()
-                    while nxt is not None and nxt <= safe and not owed:
-                        target = min(safe, max(nxt, model.now_ns) + cfg.quantum_ns)
-                        got = model.advance(target)
-                        if got:
-                            deliveries.extend(got)
-                            owed = self._owed(got)
-                        nxt = model.next_event_ns()
+                    owed = run_wire(model, safe, cfg.quantum_ns, deliveries, self._owed)
                     if deliveries:
                         self.rounds += 1
                     if not owed and clock.ticks and safe > self.last_time_ns:
