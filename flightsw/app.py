@@ -89,6 +89,7 @@ from flightsw.firefly import (
     Received,
 )
 from flightsw.icd import Codec
+from flightsw.plausibility import Plausibility
 
 BEHAVIOURS = ("hold-theta", "sun-track", "edge-on", "agent")
 FLASH_RATE_HZ = 10  # the sun sensor's flash frames for the firefly link (the kernel's 100 ms)
@@ -125,6 +126,7 @@ class Config:
     firefly_latency_ms: float = 2000.0  # the kernel's report_latency (FireflyConfig)
     firefly_seed: int = 0  # the back-off draws: seed × 1000 + node id
     agent: dict[str, Any] = field(default_factory=dict)  # AgentConfig fields (behaviour agent)
+    plausibility: bool = True  # check the sun records and turnings (flightsw.plausibility)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
@@ -217,6 +219,7 @@ class FlightSoftware:
         self.sun = SunSensorDriver()
         self.hb = HeartbeatMonitor()
         self.act = ActuatorDriver()
+        self.plausibility = Plausibility() if config.plausibility else None
         self.behaviours = Behaviours(config.behaviour, config.theta_deg, config.tolerance_deg)
         self.agent: SailAgent | None = None
         self.agent_last: AgentStep | None = None
@@ -227,6 +230,7 @@ class FlightSoftware:
         self.boot_ns: int | None = None
         self.last_step_ns: int | None = None
         self.last_turn_ns: int | None = None
+        self.last_cmd_ns: int | None = None  # the last ACT_TurnCmd, NONE included
         self.last_heartbeat_s: int | None = None
         self.steps: list[StepLog] = []
         self.keep_steps = 0  # tests set this to keep a history
@@ -264,7 +268,8 @@ class FlightSoftware:
     def _devices_ok(self, now: int | None) -> bool:
         sun_ok = self.sun.health(now, self.boot_ns) is not Health.FAILED
         act_ok = self.hb.health("ACT_Heartbeat", now, self.boot_ns) is not Health.FAILED
-        return sun_ok and act_ok and not self.act.status.fault
+        believed = self.plausibility is None or not self.plausibility.lost()
+        return sun_ok and act_ok and not self.act.status.fault and believed
 
     def _lost(self, now: int | None) -> str:
         lost = []
@@ -274,6 +279,8 @@ class FlightSoftware:
             lost.append("actuator")
         if self.act.status.fault:
             lost.append("actuator fault")
+        if self.plausibility is not None:
+            lost += self.plausibility.lost()
         return ", ".join(lost)
 
     def _contacts(self) -> tuple[Contact, ...]:
@@ -341,14 +348,24 @@ class FlightSoftware:
             d = self.behaviours.decide(Inputs(fresh, self._devices_ok(now), started,
                                               self.config.step_deg))
             step_deg = self.config.step_deg
-        # At most one turning per second of sail time (the paper's constraint).
+        # At most one turning per second of sail time (the paper's constraint), and none
+        # just after a command: the actuator executes the first command of its cycle only
+        # (ICD "States and timeouts"), so a turning sent right after a beacon step's NONE
+        # would be acknowledged and never done.
         if d.turn is not Turn.NONE and now is not None and self.last_turn_ns is not None \
                 and now - self.last_turn_ns < NS:
             d = Decision(Turn.NONE, d.layer, d.mode, "rate limit: one turning per second")
+        if d.turn is not Turn.NONE and now is not None and self.last_cmd_ns is not None \
+                and now - self.last_cmd_ns < NS // 2:
+            d = Decision(Turn.NONE, d.layer, d.mode,
+                         "the actuator took a command this cycle: next one")
         if d.turn is not Turn.NONE:
             self.last_turn_ns = now
+            if self.plausibility is not None:
+                self.plausibility.on_turn(int(d.turn), step_deg)
         self.mode = d.mode if now is not None else Mode.BOOT
         self.last_step_ns = now
+        self.last_cmd_ns = now
         if self.keep_steps:
             self.steps = [*self.steps[-self.keep_steps + 1:], StepLog(now, d, fresh)]
         valid = fresh is not None and fresh.valid
@@ -526,6 +543,8 @@ class FlightSoftware:
                 out += self._poll(now)
         record = self.sun.on_rx(rx, now)
         if record is not None:
+            if self.plausibility is not None:
+                self.plausibility.on_record(record)
             return out + self._step(record)
         self.hb.on_rx(rx, now)
         self.act.on_rx(rx, now)
@@ -543,6 +562,11 @@ def run(config: Config, bus: can.BusABC, stop: list[bool]) -> None:
             # A full or bus-off controller: the next step tries again.
             with contextlib.suppress(can.CanError):
                 bus.send(out)
+    # One line for the bench's summary (hil.launcher reads the last STATS line of a log).
+    p = fsw.plausibility
+    print("STATS " + json.dumps({"incomplete_sun_records": fsw.sun.incomplete_records,
+                                 "plausibility_alarms": dict(p.alarms) if p else None}),
+          flush=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -122,6 +122,11 @@ def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
     ref_dir = out / "reference"
     Run(with_fault(base, None), ref_dir, progress=_Quiet()).execute()
     ref = _analyse(ref_dir, sail["name"], start_s, frame_ns, duration_s)
+    if ref["mode_before"] in ("SEARCH", "BOOT", "WAIT", "EDGE_ON"):
+        log.write(f"hil campaign: warning: without faults {sail['name']} is in "
+                  f"{ref['mode_before']} when the faults begin: a sun sensor that does not "
+                  "see the sun, or a sail that does not turn, hides the faults of its values "
+                  "and turnings (start it facing the sun: --set sail.0.theta_deg=-20)\n")
     rows: list[Row] = []
     for i, e in enumerate(entries, 1):
         rows.append(_one(base, e, out, sail["name"], start_s, fault_s, duration_s, frame_ns,

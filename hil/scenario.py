@@ -186,6 +186,7 @@ FSW_SCHEMA: dict[str, Any] = {
                                                   "a service request with each hello; 0 none"),
     "firefly_led_w_sr": _f(FLOAT, 0.0, 0.0, 1e5, unit="W/sr, the senders' calibrated LED "
                                                       "intensity, for ranges; 0 unknown"),
+    "plausibility": Field(bool, True),
     "agent": AGENT_SCHEMA,
 }
 SAIL_SCHEMA: dict[str, Any] = {

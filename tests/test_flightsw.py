@@ -20,6 +20,7 @@ from flightsw.behaviours import Layer, Mode, Turn
 from flightsw.drivers import FlashRecord, FlashRecordDriver
 from flightsw.firefly import BROADCAST, LedSequence, Message, MsgType, encode_symbols
 from flightsw.icd import Codec, RxStatus, crc8
+from flightsw.plausibility import STUCK_RECORDS
 
 DB = load_database()
 NS = 1_000_000_000
@@ -63,9 +64,11 @@ class Sail:
 
 
 def make(behaviour: str = "hold-theta", theta: float = -35.3, start_s: float = 0.0,
-         step: float = 0.5) -> FlightSoftware:
+         step: float = 0.5, plausibility: bool = False) -> FlightSoftware:
+    # The hand-made records here are noiseless, which the plausibility checks rightly call
+    # a stuck sensor: they are off unless a test is about them.
     fsw = FlightSoftware(Config(dbc=str(dbc_path()), behaviour=behaviour, theta_deg=theta,
-                                start_s=start_s, step_deg=step))
+                                start_s=start_s, step_deg=step, plausibility=plausibility))
     fsw.keep_steps = 1000
     return fsw
 
@@ -134,6 +137,46 @@ def test_one_command_per_sun_record_and_estimates_reported() -> None:
 def test_hold_theta_servo_directions(alpha: float, beta: float, want: Turn) -> None:
     fsw, sail = make(theta=-35.3), Sail()
     assert turn_of(second(sail, fsw, 10, alpha, beta)) is want
+
+
+def test_a_stuck_sun_sensor_sends_the_sail_safe_and_a_live_one_brings_it_back() -> None:
+    fsw, sail = make(plausibility=True), Sail()
+    noise = iter([0.0, 0.004, -0.003, 0.002, 0.005, -0.004, 0.001, -0.002, 0.003, -0.001] * 3)
+    for t in range(10, 14):
+        second(sail, fsw, t, alpha=35.3 + next(noise))
+    assert fsw.mode is Mode.HOLD
+    for t in range(14, 14 + STUCK_RECORDS):
+        second(sail, fsw, t, alpha=35.3)  # the same record again and again
+    assert fsw.mode is Mode.SAFE and "stuck" in fsw._lost(fsw.clock.sail_time_ns)
+    t0 = 14 + STUCK_RECORDS
+    for t in range(t0, t0 + fsw.plausibility.hold_records):  # type: ignore[union-attr]
+        second(sail, fsw, t, alpha=35.3 + next(noise))
+    assert fsw.mode is Mode.HOLD
+
+
+def test_a_turning_the_sensor_never_sees_sends_the_sail_safe() -> None:
+    fsw, sail = make(plausibility=True), Sail()
+    wiggle = [0.0, 0.004, -0.003, 0.002, 0.005, -0.004, 0.001, -0.002]
+    turns = []
+    for k, t in enumerate(range(10, 18)):
+        turns.append(turn_of(second(sail, fsw, t, alpha=30.0 + wiggle[k])))  # θ −30: CW
+        if fsw.mode is Mode.SAFE:
+            break
+    assert turns[:2] == [Turn.CW, Turn.CW] and fsw.mode is Mode.SAFE
+    assert "actuator: commanded turning not seen" in fsw._lost(fsw.clock.sail_time_ns)
+
+
+def test_no_turning_right_after_a_beacon_step_the_actuator_would_drop_it() -> None:
+    # The sensor was quiet: the beacon steps (a NONE command) just before the first record
+    # comes back; a turning sent then would be the actuator's second command of its cycle.
+    fsw, sail = make(), Sail()
+    for t in range(100, 106):  # no sun record: SEARCH, then SAFE (the sensor is lost)
+        out = second(sail, fsw, t, alpha=None)
+    assert fsw.mode is Mode.SAFE and turn_of(out) is Turn.NONE  # stepped on the beacon
+    assert turn_of(feed(fsw, sail.sun(30.0, t_us=105_010_000))) is Turn.NONE
+    assert fsw.mode is Mode.HOLD  # the sensor is back …
+    assert fsw.steps[-1].decision.reason.startswith("the actuator took a command")
+    assert turn_of(second(sail, fsw, 106, alpha=30.0)) is Turn.CW  # … the turning: next cycle
 
 
 def test_search_when_the_sun_is_out_of_view_then_rate_limit() -> None:
@@ -230,7 +273,8 @@ def flash_record(sail: Sail, frame_start_ns: int, flashes: list[tuple[float, flo
 
 
 def make_link(**kw: object) -> FlightSoftware:
-    cfg = {"dbc": str(dbc_path()), "behaviour": "edge-on", "firefly": True, **kw}
+    cfg = {"dbc": str(dbc_path()), "behaviour": "edge-on", "firefly": True,
+           "plausibility": False, **kw}  # noiseless records (see make)
     return FlightSoftware(Config.from_dict(cfg))
 
 
@@ -393,7 +437,8 @@ def test_light_that_began_first_aborts_the_sequence_with_led_off() -> None:
 
 def make_agent(**kw: object) -> FlightSoftware:
     cfg = {"dbc": str(dbc_path()), "behaviour": "agent", "firefly": True,
-           "firefly_hello_s": 0.0, "firefly_led_w_sr": 4.0, **kw}
+           "firefly_hello_s": 0.0, "firefly_led_w_sr": 4.0,
+           "plausibility": False, **kw}  # noiseless records (see make)
     return FlightSoftware(Config.from_dict(cfg))
 
 
