@@ -12,6 +12,7 @@ import can
 
 from devices.node import NS, DeviceNode, NodeState, Out
 
+BOOT = 0
 RUNNING = 1
 MAX_FOLLOW_UP_NS = 2**32 - 1  # CLK_TimeFollowUp.Nanoseconds is 32 bits
 HEARTBEAT_OFFSET_NS = 500_000_000  # housekeeping together, mid-frame: one lockstep round
@@ -31,6 +32,7 @@ class ClockDevice(DeviceNode):
         self._pending: dict[int, int] = {}  # counter → whole seconds of each queued sync
         self.beacons = 0
         self.stale_syncs = 0  # syncs that went out too late for their follow-up
+        self.before_epoch = 0  # syncs sent BOOT: the sail time was negative
 
     def on_tick(self, sim_ns: int, frame_ns: int) -> list[Out]:
         """Frames for the frame [sim_ns, sim_ns + frame_ns): beacons and heartbeat."""
@@ -41,6 +43,14 @@ class ClockDevice(DeviceNode):
             t = sim_ns
             while t < sim_ns + frame_ns:
                 seconds = self.clock.sail_ns(t) // NS
+                if seconds < 0:
+                    # Before the clock's epoch (a step back past it): no valid time to
+                    # tell; BOOT says so, and no follow-up comes (ICD "Time").
+                    out.append(Out(self.encode("CLK_TimeSync", ClockStatus=BOOT, Seconds=0),
+                                   t))
+                    self.before_epoch += 1
+                    t += self.beacon_ns
+                    continue
                 msg = self.encode("CLK_TimeSync", ClockStatus=RUNNING, Seconds=seconds)
                 self._pending[self.last_counter("CLK_TimeSync")] = seconds
                 out.append(Out(msg, t))

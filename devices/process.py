@@ -31,6 +31,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,7 @@ from devices.stereo import StereoDevice
 from devices.sunsensor import SunSensorDevice
 
 KINDS = ("clock", "actuator", "sunsensor", "led", "shutter", "stereo")
+EXIT_INTERNAL_ERROR = 70  # EX_SOFTWARE: a bug in the device logic ended the process
 # Devices that act on the world other than by turning; the sun sensor joins them when its
 # config says it receives flashes (its flash timing is an effect).
 EFFECT_KINDS = ("led", "shutter", "stereo")
@@ -428,8 +430,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Handled on zenoh's receiving thread as they arrive (no hand-over to a Python
         # thread: in lockstep every tick waits for the devices' answers).
         subs = []
+        crashed: list[str] = []
+
         def direct(cb: Callable[[Any], None]) -> Any:
-            return zenoh.handlers.Callback(cb, indirect=False)
+            # A bug in the device's logic must not leave a process that is alive and
+            # silent (zenoh prints a callback's exception and goes on): it ends the device,
+            # and the bench reports a death with its exit code and this traceback.
+            def guarded(sample: Any) -> None:
+                try:
+                    cb(sample)
+                except Exception:
+                    crashed.append(traceback.format_exc())
+                    stop.set()
+                    os.write(wake_w, b"\x01")
+
+            return zenoh.handlers.Callback(guarded, indirect=False)
 
         def of_payload(cb: Callable[[bytes], None]) -> Any:
             return direct(lambda sample: cb(bytes(sample.payload)))
@@ -480,6 +495,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         token.undeclare()
         for s in subs:
             s.undeclare()
+    if crashed:
+        print(f"{cfg['name']}: internal error, the device stops:\n{crashed[0]}",
+              file=sys.stderr, flush=True)
+        return EXIT_INTERNAL_ERROR
     # One line for the bench's summary: what this device refused, by kind.
     print("STATS " + json.dumps({"malformed_payloads": dev.malformed,
                                  "e2e_errors": dev.logic.e2e_errors,

@@ -53,6 +53,7 @@ from hil.topology import Proc, processes
 
 STOP_GRACE_S = 5.0
 START_TIMEOUT_S = 120.0
+MEMORY_PERIOD_S = 5.0  # wall seconds between memory samples (memory.csv)
 PR_SET_PDEATHSIG = 1
 INJECTED_ID0 = 1000  # ids of faults injected during a run (declared ones: their index)
 
@@ -257,6 +258,18 @@ def process_cpu_s(pid: int) -> float | None:
         except (OSError, ValueError, IndexError):
             continue  # a thread that ended meanwhile
     return total / 1e9
+
+
+def process_rss_kib(pid: int) -> int | None:
+    """Resident memory of a process (KiB, VmRSS of /proc/<pid>/status); None if gone."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
 
 
 def _process_stats(log: Path) -> dict[str, Any]:
@@ -526,6 +539,9 @@ class Run(Launcher):
         self.restart_count = 0
         self._wake: threading.Condition | None = None
         self._alive: set[str] = set()
+        self.memory: dict[str, dict[str, Any]] = {}  # process → first/last/max RSS (KiB)
+        self._memory_next = 0.0
+        self._memory_file: Any = None
         self._last_startup_s = 0.0
 
     # -- faults ----------------------------------------------------------------------------
@@ -1024,6 +1040,7 @@ class Run(Launcher):
                         st = self.world_status
                     if st is not None:
                         progress.update(st.sim_time_ns)
+                    self._sample_memory(st.sim_time_ns if st else 0)
                     self._do_releases()
                     self._do_restarts(cfg_dir, log_dir)
                     dead = self._dead_child()
@@ -1040,6 +1057,7 @@ class Run(Launcher):
                         break
                 progress.update(st.sim_time_ns if st else 0, force=True)
                 progress.done()
+                self._sample_memory(st.sim_time_ns if st else 0, force=True)
                 if self.outcome == "finished" and self.sc.data["run"]["time_mode"] == "lockstep":
                     self._await_buses_drained(duration_ns)
                 self.wall_end = time.monotonic()
@@ -1057,6 +1075,8 @@ class Run(Launcher):
         finally:
             if not self.wall_end:
                 self.wall_end = time.monotonic()
+            if self._memory_file is not None:
+                self._memory_file.close()
             self.session = None
             self.stop_all()
             for c in self.children:
@@ -1121,18 +1141,43 @@ class Run(Launcher):
                                    f"{sorted(missing) + sorted(fsw_channels - fsw_up)}")
                 cond.wait(0.1)
 
-    def _cpu_now(self) -> dict[str, float]:
-        """CPU seconds used so far by every process of the run, the launcher included."""
-        pids = {c.proc.name: c.popen.pid for c in self.children}
+    def _pids(self) -> dict[str, int]:
+        """Every live process of the run by name, the arbiter and the launcher included."""
+        pids = {c.proc.name: c.popen.pid for c in self.children if not c.replaced}
         if self.arbiter is not None:
             pids["arbiter"] = self.arbiter.pid
         pids["launcher"] = os.getpid()
+        return pids
+
+    def _cpu_now(self) -> dict[str, float]:
+        """CPU seconds used so far by every process of the run, the launcher included."""
         out = {}
-        for name, pid in pids.items():
+        for name, pid in self._pids().items():
             s = process_cpu_s(pid)
             if s is not None:
                 out[name] = s
         return out
+
+    def _sample_memory(self, sim_ns: int, *, force: bool = False) -> None:
+        """Every MEMORY_PERIOD_S of wall time, one row per process in ``memory.csv``
+        (flushed: a killed run keeps it), and the first, last and largest of each."""
+        now = time.monotonic()
+        if not force and now < self._memory_next:
+            return
+        self._memory_next = now + MEMORY_PERIOD_S
+        if self._memory_file is None:
+            self._memory_file = (self.out / "memory.csv").open("w", newline="")
+            self._memory_file.write("wall_s,sim_time_ns,process,rss_kib\n")
+        wall = now - (self.run_wall_start or self.wall_start)
+        for name, pid in sorted(self._pids().items()):
+            kib = process_rss_kib(pid)
+            if kib is None:
+                continue
+            self._memory_file.write(f"{wall:.1f},{sim_ns},{name},{kib}\n")
+            m = self.memory.setdefault(name, {"first_kib": kib, "first_sim_s": sim_ns / 1e9,
+                                              "max_kib": kib})
+            m.update(last_kib=kib, last_sim_s=sim_ns / 1e9, max_kib=max(m["max_kib"], kib))
+        self._memory_file.flush()
 
     def _dead_child(self) -> Child | None:
         for c in list(self.children):
@@ -1200,6 +1245,8 @@ class Run(Launcher):
             # CPU each process used from the start of the run to its end (startup left out;
             # "arbiter" hosts the buses and the zenoh router, "launcher" records).
             "cpu_seconds": dict(self.cpu_seconds),
+            # resident memory per process (KiB), sampled into memory.csv as the run ran
+            "memory": self.memory,
             # refused by the processes, and by the bench's own recorder
             "malformed_payloads": self.events.counts["malformed"] + sum(
                 int(v.get("malformed_payloads") or 0) for v in process_stats.values()),

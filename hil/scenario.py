@@ -196,7 +196,8 @@ SAIL_SCHEMA: dict[str, Any] = {
     "theta_deg": _f(FLOAT, 90.0, -90.0, 90.0, unit="deg; 90 is edge-on"),
     "turn_step_deg": _f(FLOAT, 0.5, 0.0, 10.0, lo_open=True, unit="deg per turning"),
     "reflectivity": _f(FLOAT, 1.0, 0.0, 1.0),
-    "clock_offset_s": _f(FLOAT, 0.0, -1e6, 1e6, unit="s"),
+    "clock_offset_s": _f(FLOAT, 0.0, 0.0, 1e9, unit="s: the sail clock's reading at sim "
+                                                  "time 0, time since its epoch"),
     "clock_drift_ppm": _f(FLOAT, 0.0, -1000.0, 1000.0, unit="ppm"),
     # processes of this sail ("fsw" or a device kind) the supervisor starts again, from a
     # fresh boot, when they die during the run

@@ -7,6 +7,7 @@ reaps them all, pass or fail.
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import os
 import signal
@@ -74,6 +75,13 @@ def test_flight_software_holds_theta_and_the_run_folder_is_complete(hil_bench) -
     assert "ACT_TurnCmd" in dec.stdout and "SUN_SunAngles" in dec.stdout
     events = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     assert {e["event"] for e in events} >= {"process_start", "run_start", "process_exit"}
+    # Resident memory of every process, sampled as it ran (the soak's figure).
+    mem = list(csv.DictReader((out / "memory.csv").open()))
+    names = {p["name"] for p in summary["processes"]} | {"arbiter", "launcher"}
+    assert {r["process"] for r in mem} == names
+    assert all(int(r["rss_kib"]) > 1000 for r in mem)
+    assert set(summary["memory"]) == names
+    assert all(m["first_kib"] <= m["max_kib"] >= m["last_kib"] for m in summary["memory"].values())
 
 
 def test_same_scenario_and_seed_give_byte_identical_outputs(tmp_path: Path) -> None:

@@ -58,6 +58,20 @@ def test_a_sync_held_back_past_what_a_follow_up_can_say_gets_none() -> None:
     assert fup.msg.arbitration_id == 0x011
 
 
+def test_before_its_epoch_the_clock_says_boot_and_sends_no_follow_up() -> None:
+    # Found by the soak scenario's first draft (an offset of −200 s): a negative sail time
+    # could not be encoded, the clock's tick handler raised on every tick, and the process
+    # went on alive and silent. Offsets are ≥ 0 now; a clock step back past the epoch can
+    # still get there.
+    clk = ClockDevice(SailClockModel(offset_ns=-5 * NS))  # as a step of −5 s at 0 would
+    (sync,) = [o for o in clk.on_tick(2 * NS, NS) if o.msg.arbitration_id == 0x010]
+    rx = fsw_codec().decode(sync.msg)
+    assert rx.ok and rx.signals["ClockStatus"] == 0 and rx.signals["Seconds"] == 0
+    assert clk.on_frame(sync.msg, 2 * NS + 1000) == [] and clk.before_epoch == 1
+    (ok,) = [o for o in clk.on_tick(6 * NS, NS) if o.msg.arbitration_id == 0x010]
+    assert fsw_codec().decode(ok.msg).signals["Seconds"] == 1  # valid again
+
+
 def turn_cmd(codec: Codec, turn: int, step: float = 0.5) -> can.Message:
     return codec.encode("ACT_TurnCmd", Turn=turn, Step_deg=step)
 

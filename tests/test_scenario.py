@@ -41,6 +41,7 @@ def test_defaults_fill_a_minimal_file(tmp_path: Path) -> None:
         ("[run]\nduration_s = 'long'\n[[sail]]\nname='a'", "run.duration_s", "'long' (text)"),
         ("[run]\nspeed = 2\n[[sail]]\nname='a'", "run.speed", "unknown field"),
         ("[[sail]]\nname='a'\nr_au = -1", "sail[0].r_au", "> 0"),
+        ("[[sail]]\nname='a'\nclock_offset_s = -200", "sail[0].clock_offset_s", "epoch"),
         ("[[sail]]\nname='a'\ndevices=['sunsensor','laser']", "sail[0].devices", "device kinds"),
         ("[[sail]]\nr_au = 1", "sail[0].name", "missing"),
         ("[[sail]]\nname='a'\n[[sail]]\nname='a'", "sail[1].name", "unique"),

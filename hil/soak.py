@@ -1,0 +1,133 @@
+"""Soak figures of a run: is memory flat, and was any tick lost?
+
+``python -m hil.soak RUN_DIR [--json]`` reads the run's ``memory.csv`` (resident memory of
+every process, sampled by the launcher every few wall seconds), ``telemetry.csv`` and
+``summary.json``, and prints per process its memory at the start, at the end and at most,
+and its growth in KiB per simulated hour, fitted (least squares) over the run's second half
+so that start-up and warm-up (caches filling, the first images) do not count. A process is
+*flat* when that growth would add less than ``FLAT_SHARE`` of its memory over a simulated
+month. Ticks: telemetry must have one row per body per frame, every frame.
+
+Run a soak with ``hil run scenarios/soak.toml`` (4 sails, a simulated month; shorten it
+with ``--set run.duration_s=…``), then this on its folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from collections import Counter, defaultdict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+MONTH_S = 30 * 86_400
+FLAT_SHARE = 0.10  # growth over a month below this share of the memory: flat
+HOUR_S = 3600.0
+
+
+@dataclass(frozen=True)
+class MemoryTrend:
+    """One process's resident memory over a run (KiB; growth per simulated hour)."""
+
+    process: str
+    samples: int
+    first_kib: int
+    last_kib: int
+    max_kib: int
+    growth_kib_per_h: float
+    month_growth_share: float  # the fitted growth over a month, as a share of last_kib
+    flat: bool
+
+
+def _fit_slope(xs: list[float], ys: list[float]) -> float:
+    n = len(xs)
+    if n < 2:
+        return 0.0
+    mx, my = sum(xs) / n, sum(ys) / n
+    sxx = sum((x - mx) ** 2 for x in xs)
+    if sxx == 0.0:
+        return 0.0
+    return sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sxx
+
+
+def memory_trends(rows: list[dict[str, str]]) -> list[MemoryTrend]:
+    """Trends from ``memory.csv`` rows (wall_s, sim_time_ns, process, rss_kib)."""
+    by: dict[str, list[tuple[float, int]]] = defaultdict(list)
+    for r in rows:
+        by[r["process"]].append((int(r["sim_time_ns"]) / 1e9, int(r["rss_kib"])))
+    out = []
+    for name, pts in sorted(by.items()):
+        pts.sort()
+        t_end = pts[-1][0]
+        late = [(t, k) for t, k in pts if t >= t_end / 2] or pts
+        slope_s = _fit_slope([t for t, _ in late], [float(k) for _, k in late])
+        last = pts[-1][1]
+        share = slope_s * MONTH_S / last if last else math.inf
+        out.append(MemoryTrend(name, len(pts), pts[0][1], last, max(k for _, k in pts),
+                               round(slope_s * HOUR_S, 3), round(share, 4),
+                               share < FLAT_SHARE))
+    return out
+
+
+def ticks_lost(run_dir: Path) -> tuple[int, int]:
+    """(frames expected, frames with a row for every body missing) from telemetry."""
+    summary = json.loads((run_dir / "summary.json").read_text())
+    frames = int(summary.get("frames") or 0)
+    with (run_dir / "telemetry.csv").open() as fh:
+        rows = Counter(r["sim_time_ns"] for r in csv.DictReader(fh))
+    bodies = max(rows.values(), default=0)
+    full = sum(1 for n in rows.values() if n == bodies)
+    return frames, frames - full
+
+
+def analyse(run_dir: Path) -> dict[str, object]:
+    """The soak figures of a run folder."""
+    path = run_dir / "memory.csv"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no memory.csv; is {run_dir} a run folder of "
+                                "hil run (made since memory sampling exists)?")
+    with path.open() as fh:
+        trends = memory_trends(list(csv.DictReader(fh)))
+    frames, lost = ticks_lost(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    return {"run": str(run_dir), "outcome": summary.get("outcome"),
+            "sim_seconds": summary.get("sim_seconds"),
+            "realtime_factor": summary.get("realtime_factor"),
+            "frames": frames, "ticks_lost": lost,
+            "memory": [asdict(t) for t in trends],
+            "all_flat": all(t.flat for t in trends)}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m hil.soak", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    args = p.parse_args(argv)
+    try:
+        a = analyse(args.run_dir)
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"hil.soak: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(a, indent=1))
+        return 0
+    print(f"{a['run']}: {a['outcome']}, {a['sim_seconds']} sim s at "
+          f"{float(str(a['realtime_factor'] or 0)):.1f}x; frames {a['frames']}, "
+          f"ticks lost {a['ticks_lost']}")
+    print(f"{'process':<22} {'samples':>7} {'first MiB':>9} {'last MiB':>9} {'max MiB':>8} "
+          f"{'KiB/sim h':>10} {'month %':>8}  flat")
+    for m in a["memory"]:  # type: ignore[attr-defined]
+        print(f"{m['process']:<22} {m['samples']:>7} {m['first_kib'] / 1024:>9.1f} "
+              f"{m['last_kib'] / 1024:>9.1f} {m['max_kib'] / 1024:>8.1f} "
+              f"{m['growth_kib_per_h']:>10.1f} {100 * m['month_growth_share']:>8.2f}  "
+              f"{'yes' if m['flat'] else 'NO'}")
+    return 0 if a["all_flat"] and a["ticks_lost"] == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,59 @@
+"""hil.soak: memory trends and lost ticks, on run folders written by hand."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from hil.soak import FLAT_SHARE, MONTH_S, analyse, main, memory_trends
+
+
+def _run_dir(tmp: Path, leak_kib_per_h: float, drop_tick: int | None = None) -> Path:
+    d = tmp / "run"
+    d.mkdir()
+    rows = ["wall_s,sim_time_ns,process,rss_kib"]
+    for k in range(0, 49):  # every half hour for a simulated day
+        t_s = k * 1800
+        warm = 20_000 if k > 0 else 5_000  # a start-up jump the fit must not count
+        rows.append(f"{k},{t_s * 10**9},world,{warm + round(leak_kib_per_h * t_s / 3600)}")
+        rows.append(f"{k},{t_s * 10**9},sail0-fsw,30000")
+    (d / "memory.csv").write_text("\n".join(rows) + "\n")
+    tele = ["sim_time_ns,body"]
+    for k in range(10):
+        for body in ("sail0", "ball"):
+            if not (k == drop_tick and body == "ball"):
+                tele.append(f"{k * 10**9},{body}")
+    (d / "telemetry.csv").write_text("\n".join(tele) + "\n")
+    (d / "summary.json").write_text(json.dumps({"outcome": "finished", "sim_seconds": 10.0,
+                                                "realtime_factor": 50.0, "frames": 10}))
+    return d
+
+
+def test_a_flat_run_is_flat_and_the_start_up_jump_does_not_count(tmp_path: Path) -> None:
+    a = analyse(_run_dir(tmp_path, 0.0))
+    assert a["all_flat"] and a["ticks_lost"] == 0 and a["frames"] == 10
+    world = next(m for m in a["memory"] if m["process"] == "world")  # type: ignore[attr-defined]
+    assert world["first_kib"] == 5000 and world["last_kib"] == 20000
+    assert world["growth_kib_per_h"] == 0.0
+    assert main([str(tmp_path / "run")]) == 0
+
+
+def test_a_leak_is_measured_and_a_lost_tick_counted(tmp_path: Path) -> None:
+    # 10 % of 20 MiB over a month is flat's limit; leak three times that
+    leak = 3 * FLAT_SHARE * 20_000 / (MONTH_S / 3600)
+    a = analyse(_run_dir(tmp_path, leak, drop_tick=4))
+    world = next(m for m in a["memory"] if m["process"] == "world")  # type: ignore[attr-defined]
+    assert abs(world["growth_kib_per_h"] - leak) < 0.01 * leak and not world["flat"]
+    assert a["ticks_lost"] == 1 and not a["all_flat"]
+    assert main([str(tmp_path / "run")]) == 1
+
+
+def test_trends_fit_the_second_half_only() -> None:
+    rows = [{"sim_time_ns": str(t * 10**9), "process": "p", "rss_kib": str(k)}
+            for t, k in [(0, 100), (10, 900), (20, 1000), (30, 1000), (40, 1000)]]
+    (t,) = memory_trends(rows)
+    assert t.growth_kib_per_h == 0.0 and t.max_kib == 1000 and t.samples == 5
+
+
+def test_not_a_run_folder_exits_2(tmp_path: Path) -> None:
+    assert main([str(tmp_path)]) == 2
