@@ -30,6 +30,7 @@ import numpy as np
 
 from envsim import EnvsimError
 from envsim.attitude import Turning, cone_angle_rad, theta_rad
+from envsim.bulklink import ShutterLink, box_view
 from envsim.messages import (
     Actuation,
     BodyTruth,
@@ -39,6 +40,7 @@ from envsim.messages import (
     WorldStatus,
 )
 from envsim.messages_optical import FlashImage, FlashSensorConfig, LedEmission
+from envsim.messages_shutter import ShutterPattern, ShutterSamples
 from envsim.messages_stereo import StereoImage, StereoRigState
 from envsim.optical import Emitter, OpticalBody, flashes_seen, inertial_from_body, on_intervals
 from envsim.physics import drag_lift_components, light_accel, light_coefficients
@@ -197,6 +199,8 @@ class World:
         self.flash_rngs = [np.random.default_rng([cfg.seed, i, 1]) for i in range(n)]
         self._flash_bg: dict[int, tuple[Any, Any]] = {}
         self.flash_mode = FlashModeParams()
+        # The shutter banks' light link (envsim.bulklink): patterns in, samples out.
+        self.shutter_link = ShutterLink(n, cfg.seed)
         # The stereo rigs: each one's latest pose and request, its noise, its pair count.
         self.rig_state: list[StereoRigState | None] = [None] * n
         self.stereo_rngs = [np.random.default_rng([cfg.seed, i, 2]) for i in range(n)]
@@ -401,6 +405,21 @@ class World:
                                    frame.saturated_px, img.tobytes()))
         return out
 
+    def sense_shutter(self, j: int, t0_ns: int, t1_ns: int) -> list[ShutterSamples]:
+        """What sail j's receive camera saw of every other sail's sending shutter box in
+        [t0, t1) (envsim.bulklink), in the present geometry."""
+        st = self.sim.state
+        out = []
+        for i in self.shutter_link.active(t0_ns, t1_ns):
+            if i == j:
+                continue
+            face = inertial_from_body(OpticalBody.from_arrays(st.pos_m[i], st.attitude[i]))[:, 2]
+            view = box_view(st.pos_m[i], face, st.pos_m[j], self.irradiance_w_m2(i))
+            got = self.shutter_link.sense(j, i, t0_ns, t1_ns, view)
+            if got is not None:
+                out.append(got)
+        return out
+
     def prune_emissions(self, before_ns: int) -> None:
         """Forget emissions that ended before ``before_ns`` (keep the last one before it)."""
         for es in self.led_emissions:
@@ -485,6 +504,7 @@ EFFECT_DEVICES: dict[str, Callable[[World, int, bytes], None]] = {
     "led": lambda w, i, payload: w.add_emission(i, LedEmission.unpack(payload)),
     "sunsensor": lambda w, i, payload: w.set_flash_config(i, FlashSensorConfig.unpack(payload)),
     "stereo": lambda w, i, payload: w.set_rig_state(i, StereoRigState.unpack(payload)),
+    "shutter": lambda w, i, payload: w.shutter_link.add(i, ShutterPattern.unpack(payload)),
 }
 
 
@@ -579,6 +599,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                           if k in EFFECT_DEVICES and (k != "sunsensor" or cfg.flash_link)]
         pub_stereo = {s.name: publisher(key(run, "sense", s.name, "stereo"), express=True)
                       for s in cfg.sails if "stereo" in s.devices}
+        pub_shutter = {s.name: publisher(key(run, "sense", s.name, "shutter"))
+                       for s in cfg.sails if "shutter" in s.devices}
         # Flash readouts go on the sun sensor's own key, before its sun image: one key, one
         # order, so the device handles a frame's readouts before the frame's sun image.
         flash_to = {s.name for s in cfg.sails if "sunsensor" in s.devices and cfg.flash_link}
@@ -686,6 +708,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                         for flash in world.sense_flashes(i, t - cfg.frame_ns, t):
                             pub_sense[s.name].put(flash.pack())
                 world.prune_emissions(t - cfg.frame_ns)
+            if pub_shutter and t > 0:
+                # What each receive camera saw of the frame that just ended (every sender's
+                # patterns of it are in: their done marks came).
+                for i, s in enumerate(cfg.sails):
+                    if s.name in pub_shutter:
+                        for smp in world.sense_shutter(i, t - cfg.frame_ns, t):
+                            pub_shutter[s.name].put(smp.pack())
+                world.shutter_link.prune(t - cfg.frame_ns)
             for i, s in enumerate(cfg.sails):
                 if s.name in pub_stereo:
                     for simg in world.sense_stereo(i):
@@ -740,7 +770,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     # One line for the bench's summary: what this process refused (malformed payloads).
     print("STATS " + json.dumps({"malformed_payloads": box.malformed,
                                  "images_faulted": world.images_faulted,
-                                 "holds_expired": holds_expired}), flush=True)
+                                 "holds_expired": holds_expired,
+                                 "shutter_frames_sent": world.shutter_link.samples_sent,
+                                 "shutter_box_unseen": world.shutter_link.unseen}), flush=True)
     return 0
 
 

@@ -44,6 +44,7 @@ import argparse
 import contextlib
 import json
 import signal
+import struct
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -66,6 +67,7 @@ from flightsw.agent import (
     sun_body_from_fix,
 )
 from flightsw.behaviours import Behaviours, Decision, Inputs, Layer, Mode, Turn
+from flightsw.bulk import MAX_TRANSFER_BYTES, BulkReceiver, BulkSender, SenderPhase
 from flightsw.drivers import (
     NS,
     ActuatorDriver,
@@ -88,7 +90,7 @@ from flightsw.firefly import (
     MsgType,
     Received,
 )
-from flightsw.icd import Codec
+from flightsw.icd import Codec, Rx
 from flightsw.plausibility import Plausibility
 
 BEHAVIOURS = ("hold-theta", "sun-track", "edge-on", "agent")
@@ -127,6 +129,8 @@ class Config:
     firefly_seed: int = 0  # the back-off draws: seed × 1000 + node id
     agent: dict[str, Any] = field(default_factory=dict)  # AgentConfig fields (behaviour agent)
     plausibility: bool = True  # check the sun records and turnings (flightsw.plausibility)
+    bulk_send_at_s: float = 0.0  # a worker: send its survey log this long after boot (0: no)
+    bulk_receive: bool = False  # a messenger: receive bulk transfers (START_RX at boot)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
@@ -220,6 +224,11 @@ class FlightSoftware:
         self.hb = HeartbeatMonitor()
         self.act = ActuatorDriver()
         self.plausibility = Plausibility() if config.plausibility else None
+        # Bulk data (flightsw.bulk): the worker's survey log (one 20-byte line per sun
+        # record: sail ns, α, β, irradiance) goes to the messenger through the shutters.
+        self.survey = bytearray()
+        self.bulk_tx = BulkSender() if config.bulk_send_at_s > 0 else None
+        self.bulk_rx = BulkReceiver() if config.bulk_receive else None
         self.behaviours = Behaviours(config.behaviour, config.theta_deg, config.tolerance_deg)
         self.agent: SailAgent | None = None
         self.agent_last: AgentStep | None = None
@@ -370,6 +379,9 @@ class FlightSoftware:
             self.steps = [*self.steps[-self.keep_steps + 1:], StepLog(now, d, fresh)]
         valid = fresh is not None and fresh.valid
         dist = fresh.sun_distance_au if valid and fresh is not None else None
+        if self.bulk_tx is not None and valid and fresh is not None and now is not None:
+            self.survey += struct.pack("<qfff", now, fresh.alpha_deg, fresh.beta_deg,
+                                       fresh.irradiance_w_m2)
         # The agent's layers (AgentLayer: 5 safe, 7 avoid, 8 attract, 9 explore) share the
         # Behaviour signal with the fixed behaviours' (Layer: 0 … 6).
         behaviour = int(self.agent_last.layer) if self.agent_last is not None else int(
@@ -404,6 +416,43 @@ class FlightSoftware:
         if self.config.led_beacon:
             out.append(self.codec.encode("LED_Cmd", Mode=1, Pattern=0xFF, Intensity_pct=100.0,
                                          Duration_us=0))
+        if self.bulk_rx is not None:
+            name, sig = self.bulk_rx.start_command()
+            out.append(self.codec.encode(name, **sig))
+        return out
+
+    def _bulk_frames(self, items: list[tuple[str, dict[str, int] | bytes]]
+                     ) -> list[can.Message]:
+        out = []
+        for name, what in items:
+            if isinstance(what, bytes):  # a segment: the ICD's byte layout, sliced
+                m = self.codec.db.get_message_by_name(name)
+                out.append(can.Message(arbitration_id=m.frame_id, data=what,
+                                       is_extended_id=False, is_fd=True, bitrate_switch=True))
+            else:
+                out.append(self.codec.encode(name, **what))
+        return out
+
+    def _on_bulk(self, rx: Rx, msg: can.Message, now: int | None) -> list[can.Message]:
+        """Feed the bulk sender and receiver; the sender loads one segment per frame."""
+        out: list[can.Message] = []
+        tx = self.bulk_tx
+        if tx is not None:
+            if rx.name == "SHU_Status":
+                sig = rx.signals
+                out += self._bulk_frames(tx.on_status(int(sig["State"]), int(sig["TransferId"]),
+                                                      int(sig["TransferResult"])))
+            if (tx.phase is SenderPhase.WAITING and now is not None and self.boot_ns is not None
+                    and now - self.boot_ns >= self.config.bulk_send_at_s * NS and self.survey):
+                tx.start(bytes(self.survey[:MAX_TRANSFER_BYTES]))
+            out += self._bulk_frames(tx.pace())
+        if self.bulk_rx is not None:
+            if rx.name == "SHU_RxSegment":
+                self.bulk_rx.on_segment(bytes(msg.data))
+            elif rx.name == "SHU_RxEnd":
+                sig = rx.signals
+                self.bulk_rx.on_end(int(sig["TransferId"]), int(sig["TotalLength_B"]),
+                                    int(sig["Crc32"]))
         return out
 
     def _heartbeat(self, now: int) -> list[can.Message]:
@@ -511,6 +560,8 @@ class FlightSoftware:
             return []
         now = self.clock.sail_time_ns
         out: list[can.Message] = []
+        if self.bulk_tx is not None or self.bulk_rx is not None:
+            out += self._on_bulk(rx, msg, now)
         if self.clock.on_rx(rx):
             now = self.clock.sail_time_ns
             assert now is not None
@@ -564,9 +615,16 @@ def run(config: Config, bus: can.BusABC, stop: list[bool]) -> None:
                 bus.send(out)
     # One line for the bench's summary (hil.launcher reads the last STATS line of a log).
     p = fsw.plausibility
-    print("STATS " + json.dumps({"incomplete_sun_records": fsw.sun.incomplete_records,
-                                 "plausibility_alarms": dict(p.alarms) if p else None}),
-          flush=True)
+    stats: dict[str, Any] = {"incomplete_sun_records": fsw.sun.incomplete_records,
+                             "plausibility_alarms": dict(p.alarms) if p else None}
+    if fsw.bulk_tx is not None:
+        stats["bulk_sent"] = {"phase": fsw.bulk_tx.phase.value, "bytes": len(fsw.bulk_tx.data),
+                              "crc32": fsw.bulk_tx.crc32(), "failure": fsw.bulk_tx.failure}
+    if fsw.bulk_rx is not None:
+        stats["bulk_received"] = [{"transfer_id": r.transfer_id, "bytes": r.length,
+                                   "complete": r.complete, "crc_ok": r.crc_ok,
+                                   "crc32": r.sender_crc32} for r in fsw.bulk_rx.received]
+    print("STATS " + json.dumps(stats), flush=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -104,7 +104,7 @@ def _name(default: str | None = None) -> Field:
 
 
 FLOAT = (int, float)
-DEVICE_KINDS = ("sunsensor", "actuator", "clock", "led", "stereo")
+DEVICE_KINDS = ("sunsensor", "actuator", "clock", "led", "stereo", "shutter")
 DEFAULT_DEVICES = ("sunsensor", "actuator", "clock")
 BEHAVIOURS = ("hold-theta", "sun-track", "edge-on", "agent")
 # The Sail Agent's settings ([sail.fsw.agent]; flightsw.agent.AgentConfig), defaults from
@@ -187,6 +187,10 @@ FSW_SCHEMA: dict[str, Any] = {
     "firefly_led_w_sr": _f(FLOAT, 0.0, 0.0, 1e5, unit="W/sr, the senders' calibrated LED "
                                                       "intensity, for ranges; 0 unknown"),
     "plausibility": Field(bool, True),
+    "bulk_send_at_s": _f(FLOAT, 0.0, 0.0, 1e9, unit="s of sail time after boot when a "
+                                                    "worker sends its survey log through "
+                                                    "its shutters; 0 never"),
+    "bulk_receive": Field(bool, False),
     "agent": AGENT_SCHEMA,
 }
 SAIL_SCHEMA: dict[str, Any] = {
@@ -202,7 +206,7 @@ SAIL_SCHEMA: dict[str, Any] = {
     # processes of this sail ("fsw" or a device kind) the supervisor starts again, from a
     # fresh boot, when they die during the run
     "restart": Field(list, [], False,
-                     lambda v: all(x in ("fsw", *DEVICE_KINDS, "shutter") for x in v),
+                     lambda v: all(x in ("fsw", *DEVICE_KINDS) for x in v),
                      "a list of 'fsw' or device kinds"),
     "devices": Field(list, list(DEFAULT_DEVICES), False,
                      lambda v: all(isinstance(x, str) and x in DEVICE_KINDS for x in v)

@@ -133,6 +133,8 @@ def fsw_config(sc: Scenario, sail: dict[str, Any], run: str, endpoint: str) -> d
         "firefly_led_w_sr": f["firefly_led_w_sr"] or None,
         "firefly_seed": int(sc.data["run"]["seed"]),
         "plausibility": f["plausibility"],
+        "bulk_send_at_s": f["bulk_send_at_s"],
+        "bulk_receive": f["bulk_receive"],
         # the Sail Agent's table (AgentConfig fields); its step is the sail's turning step
         "agent": {**f["agent"], "step_deg": sail["turn_step_deg"]}
         if f["behaviour"] == "agent" else {},
