@@ -76,8 +76,11 @@ from flightsw.drivers import (
     FlashRecordDriver,
     Health,
     HeartbeatMonitor,
+    StereoDriver,
+    StereoRecord,
     SunRecord,
     SunSensorDriver,
+    stereo_range_m,
 )
 from flightsw.firefly import (
     BROADCAST,
@@ -99,6 +102,7 @@ LED_MAX_SYMBOLS = 320  # per LED_Sequence frame (ICD "LED sequences")
 HELLO_FIRST_NS = 2 * NS  # first hello after boot: the flash records have begun by then
 NEIGHBOUR_VIEW_NS = 600 * NS  # "in view": heard from within this much sail time
 LINK_RX_KEEP = 10_000
+STEREO_RECORD = ("STR_ImageA", "STR_ImageB", "STR_Angles", "STR_Status")
 MAC_STATE_CODE = {MacState.IDLE: 0, MacState.DEFER: 1, MacState.BACKOFF: 2, MacState.YIELD: 3,
                   MacState.TRANSMIT: 4}
 
@@ -229,6 +233,9 @@ class FlightSoftware:
         self.survey = bytearray()
         self.bulk_tx = BulkSender() if config.bulk_send_at_s > 0 else None
         self.bulk_rx = BulkReceiver() if config.bulk_receive else None
+        # Stereo ranging (stereo_track): the paper's a = b method on each stereo record.
+        self.stereo = StereoDriver() if config.stereo_track else None
+        self.stereo_ranges: list[tuple[int | None, float]] = []  # (sail ns, range m), kept
         self.behaviours = Behaviours(config.behaviour, config.theta_deg, config.tolerance_deg)
         self.agent: SailAgent | None = None
         self.agent_last: AgentStep | None = None
@@ -421,6 +428,19 @@ class FlightSoftware:
             out.append(self.codec.encode(name, **sig))
         return out
 
+    def _ranging(self, st: StereoRecord, now: int | None) -> list[can.Message]:
+        """FSW_Ranging for one stereo record: a range only once the rig has converged
+        (a = b), from the board length it measured."""
+        h = stereo_range_m(st.a_deg, st.b_deg, st.board_m) \
+            if st.valid and st.converged and st.board_m is not None else None
+        if h is not None:
+            self.stereo_ranges = [*self.stereo_ranges[-999:], (now, h)]
+        diff = max(-3.2768, min(3.2767, st.a_deg - st.b_deg))
+        return [self.codec.encode("FSW_Ranging", StereoValid=int(h is not None),
+                                  Converged=int(st.converged),
+                                  StereoRange_m=min(167772.15, h) if h is not None else 0.0,
+                                  AngleDiff_deg=diff)]
+
     def _bulk_frames(self, items: list[tuple[str, dict[str, int] | bytes]]
                      ) -> list[can.Message]:
         out = []
@@ -585,6 +605,9 @@ class FlightSoftware:
             if quiet and (self.last_step_ns is None or now - self.last_step_ns >= NS):
                 out += self._step(None)
             return out
+        if self.stereo is not None and rx.name in STEREO_RECORD:
+            st = self.stereo.on_rx(rx)
+            return out + (self._ranging(st, now) if st is not None else [])
         if rx.name in ("SUN_FlashFrame", "SUN_Flash"):
             flash = self.flashes.on_rx(rx, now)
             return self._on_flash_record(flash, now) if flash is not None else out

@@ -281,3 +281,59 @@ class ActuatorDriver:
             s = rx.signals
             self.status = ActuatorStatus(int(s["LastTurn"]), int(s["ExecutedCount"]),
                                          int(s["AckResult"]), bool(s["Fault"]), sail_time_ns)
+
+
+@dataclass(frozen=True)
+class StereoRecord:
+    """One complete stereo record (STR_ImageA + STR_ImageB + STR_Angles, one Counter)."""
+
+    valid: bool  # both cameras saw the target
+    converged: bool  # the rig turned its cameras until a = b (its tolerance)
+    a_deg: float
+    b_deg: float
+    board_m: float | None  # the board length STR_Status last reported
+
+
+def stereo_range_m(a_deg: float, b_deg: float, board_m: float) -> float | None:
+    """The paper's isosceles triangle: h = B / (tan a + tan b) (= B / (2 tan a) at a = b),
+    a and b the camera lines from the board normal (ICD "Sensor conventions")."""
+    t = math.tan(math.radians(a_deg)) + math.tan(math.radians(b_deg))
+    if not board_m > 0.0 or not t > 0.0:
+        return None
+    return board_m / t
+
+
+class StereoDriver:
+    """Assembles the stereo record and keeps the board length from STR_Status."""
+
+    def __init__(self) -> None:
+        self._parts: dict[str, dict[str, float]] = {}
+        self.board_m: float | None = None
+        self.records = 0
+        self.incomplete_records = 0
+
+    def on_rx(self, rx: Rx) -> StereoRecord | None:
+        """Feed a frame; returns a record when one completes."""
+        if rx.name == "STR_Status":
+            self.board_m = float(rx.signals["BoardLength_m"])
+            return None
+        if rx.name not in ("STR_ImageA", "STR_ImageB", "STR_Angles"):
+            return None
+        if rx.name == "STR_ImageA":
+            if self._parts:
+                self.incomplete_records += 1
+            self._parts = {}
+        self._parts[rx.name] = dict(rx.signals)
+        if rx.name != "STR_Angles":
+            return None
+        parts, self._parts = self._parts, {}
+        counters = {int(p["Counter"]) for p in parts.values()}
+        if len(parts) != 3 or len(counters) != 1:
+            self.incomplete_records += 1
+            return None
+        ang = parts["STR_Angles"]
+        self.records += 1
+        return StereoRecord(valid=bool(ang["Valid"]) and bool(parts["STR_ImageA"]["Valid"])
+                            and bool(parts["STR_ImageB"]["Valid"]),
+                            converged=bool(ang["Converged"]), a_deg=float(ang["AngleA_deg"]),
+                            b_deg=float(ang["AngleB_deg"]), board_m=self.board_m)

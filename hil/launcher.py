@@ -506,6 +506,7 @@ class Run(Launcher):
         self.truth_by_time: dict[int, Any] = {}
         self.theta_errors: dict[str, list[float]] = {}
         self.dist_errors: dict[str, list[float]] = {}
+        self.range_errors: dict[str, list[float]] = {}  # FSW_Ranging − truth (m)
         self.wall_start = 0.0
         self.wall_end = 0.0
         self.run_wall_start = 0.0
@@ -835,7 +836,7 @@ class Run(Launcher):
             if msg.is_error_frame and to:
                 continue  # a node's own controller state, not something on the wire
             self.recorder.can_line(channel, format_log_line(msg, channel))
-            if msg.arbitration_id == 0x410 and not msg.is_error_frame:
+            if msg.arbitration_id in (0x410, 0x413) and not msg.is_error_frame:
                 self._on_estimates(channel, msg)
             elif msg.arbitration_id == 0x412 and not msg.is_error_frame:
                 self._on_agent(channel, msg)
@@ -845,15 +846,17 @@ class Run(Launcher):
 
     def _on_estimates(self, channel: str, msg: Any) -> None:
         # The flight software's own estimates, compared with the truth of that frame.
+        ranging = msg.arbitration_id == 0x413
         try:
-            decoded = self._fsw_estimates.decode(bytes(msg.data), decode_choices=False)
+            decoded = (self._fsw_ranging if ranging else self._fsw_estimates).decode(
+                bytes(msg.data), decode_choices=False)
         except Exception:
             return
         if not isinstance(decoded, dict):
             return
         sig: dict[str, Any] = decoded
-        mode = int(sig["Mode"])
-        if self.modes.get(channel) != mode:
+        mode = -1 if ranging else int(sig["Mode"])
+        if not ranging and self.modes.get(channel) != mode:
             from flightsw.behaviours import Mode
 
             self.modes[channel] = mode
@@ -893,6 +896,13 @@ class Run(Launcher):
     def _match_estimates(self, truth: Any, channel: str, sig: dict[str, Any]) -> None:
         body = next((b for b in truth.bodies if b.name == channel), None)
         if body is None:
+            return
+        if "StereoRange_m" in sig:  # FSW_Ranging: the rig's target is the first ball
+            ball = next((b for b in truth.bodies if b.name in self._ball_names), None)
+            if sig["StereoValid"] and ball is not None:
+                true_m = math.dist(body.pos_m, ball.pos_m)
+                self.range_errors.setdefault(channel, []).append(
+                    float(sig["StereoRange_m"]) - true_m)
             return
         if sig["ThetaValid"]:
             err = float(sig["ThetaEst_deg"]) - body.theta_deg
@@ -940,6 +950,8 @@ class Run(Launcher):
         self._last_seq: dict[str, int] = {}
         self._fsw_estimates = load_database().get_message_by_name("FSW_Estimates")
         self._fsw_agent = load_database().get_message_by_name("FSW_Agent")
+        self._fsw_ranging = load_database().get_message_by_name("FSW_Ranging")
+        self._ball_names = [b["name"] for b in balls[:1]]
         self._au_m = get_constants(self.sc.data["run"]["constants"]).au_m
         self.last_sim_ns = 0
         self.run_id = new_run_id()
@@ -1264,7 +1276,8 @@ class Run(Launcher):
             "agent": {k: self.agent_tally[k] for k in sorted(self.agent_tally)} or None,
             "estimate_errors": {
                 name: {"theta_deg": stats(self.theta_errors.get(name, [])),
-                       "sun_distance_au": stats(self.dist_errors.get(name, []))}
+                       "sun_distance_au": stats(self.dist_errors.get(name, [])),
+                       "stereo_range_m": stats(self.range_errors.get(name, []))}
                 for name in self.recorder.sail_names
             },
         }

@@ -197,7 +197,8 @@ def test_one_sender_and_known_receivers() -> None:
         assert len(m.senders) == 1 and m.senders[0] in nodes, m.name
         assert set(m.receivers) <= nodes - set(m.senders), m.name
         # Only the flight computer's housekeeping may have no receiver on the bus.
-        assert m.receivers or m.name in ("FSW_Estimates", "FSW_Link", "FSW_Agent"), m.name
+        assert m.receivers or m.name in ("FSW_Estimates", "FSW_Link", "FSW_Agent",
+                                         "FSW_Ranging"), m.name
         if group(m) == "COMMAND":
             assert m.senders == ["FSW"], m.name
 

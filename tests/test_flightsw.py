@@ -179,6 +179,36 @@ def test_no_turning_right_after_a_beacon_step_the_actuator_would_drop_it() -> No
     assert turn_of(second(sail, fsw, 106, alpha=30.0)) is Turn.CW  # … the turning: next cycle
 
 
+def test_stereo_ranging_by_the_isosceles_triangle_once_converged() -> None:
+    fsw = FlightSoftware(Config(dbc=str(dbc_path()), behaviour="edge-on", stereo_track=True,
+                                plausibility=False))
+    sail, codec = Sail(), Codec(dbc_path())
+    feed(fsw, sail.beacon(100 * NS))
+    feed(fsw, [sail.frame("STR_Status", RigState=2, CamAckCounter=0, CamAckResult=1,
+                          BoardAckCounter=0, BoardAckResult=1, BoardAngle_deg=90.0,
+                          BoardLength_m=1.0)])
+    a = math.degrees(math.atan(0.5 / 1000.0))  # a target 1 km off the board's middle
+
+    def record(conv: int, b: float) -> dict[str, Any]:
+        ra = sail.frame("STR_ImageA", Valid=1, X_px=0.0, Y_px=0.0, FrameCounter=1)
+        c = sail.counter["STR_ImageA"]
+        rb = sail.frame("STR_ImageB", counter=c, Valid=1, X_px=0.0, Y_px=0.0, FrameCounter=1)
+        ang = sail.frame("STR_Angles", counter=c, Valid=1, Converged=conv, AngleA_deg=a,
+                         AngleB_deg=b)
+        (out,) = [m for m in feed(fsw, [ra, rb, ang]) if m.arbitration_id == 0x413]
+        rx = codec.decode(out)
+        assert rx.ok
+        return dict(rx.signals)
+
+    far = record(0, a + 0.5)  # still turning: no range
+    assert far["StereoValid"] == 0 and far["AngleDiff_deg"] == pytest.approx(-0.5, abs=1e-4)
+    got = record(1, a)
+    assert got["StereoValid"] == 1
+    # h = B / (2 tan a), to the angles' 0.0001° resolution: ±1 m at 1 km
+    assert got["StereoRange_m"] == pytest.approx(1000.0, abs=2.0)
+    assert fsw.stereo_ranges[-1][1] == pytest.approx(1000.0, abs=2.0)
+
+
 def test_search_when_the_sun_is_out_of_view_then_rate_limit() -> None:
     fsw, sail = make(), Sail()
     assert turn_of(second(sail, fsw, 10, None) + feed(fsw, sail.sun(0, valid=0))) is Turn.CC
