@@ -260,6 +260,27 @@ def process_cpu_s(pid: int) -> float | None:
     return total / 1e9
 
 
+class ErrorStats:
+    """Count, mean, rms and largest magnitude of a stream of errors, in constant memory."""
+
+    __slots__ = ("max_abs", "n", "sum", "sum_sq")
+
+    def __init__(self) -> None:
+        self.n, self.sum, self.sum_sq, self.max_abs = 0, 0.0, 0.0, 0.0
+
+    def add(self, x: float) -> None:
+        self.n += 1
+        self.sum += x
+        self.sum_sq += x * x
+        self.max_abs = max(self.max_abs, abs(x))
+
+    def summary(self) -> dict[str, float] | None:
+        if not self.n:
+            return None
+        return {"n": self.n, "mean": self.sum / self.n,
+                "rms": math.sqrt(self.sum_sq / self.n), "max_abs": self.max_abs}
+
+
 def process_rss_kib(pid: int) -> int | None:
     """Resident memory of a process (KiB, VmRSS of /proc/<pid>/status); None if gone."""
     try:
@@ -504,9 +525,11 @@ class Run(Launcher):
         self.event_listeners: list[Callable[[dict[str, Any]], None]] = []
         self.world_status: Any = None
         self.truth_by_time: dict[int, Any] = {}
-        self.theta_errors: dict[str, list[float]] = {}
-        self.dist_errors: dict[str, list[float]] = {}
-        self.range_errors: dict[str, list[float]] = {}  # FSW_Ranging − truth (m)
+        # The flight software's estimates against truth, as running sums (a month-long run
+        # must not keep every error: a soak found the launcher growing 1 MiB per sim hour).
+        self.theta_errors: dict[str, ErrorStats] = {}
+        self.dist_errors: dict[str, ErrorStats] = {}
+        self.range_errors: dict[str, ErrorStats] = {}  # FSW_Ranging − truth (m)
         self.wall_start = 0.0
         self.wall_end = 0.0
         self.run_wall_start = 0.0
@@ -901,15 +924,16 @@ class Run(Launcher):
             ball = next((b for b in truth.bodies if b.name in self._ball_names), None)
             if sig["StereoValid"] and ball is not None:
                 true_m = math.dist(body.pos_m, ball.pos_m)
-                self.range_errors.setdefault(channel, []).append(
+                self.range_errors.setdefault(channel, ErrorStats()).add(
                     float(sig["StereoRange_m"]) - true_m)
             return
         if sig["ThetaValid"]:
             err = float(sig["ThetaEst_deg"]) - body.theta_deg
-            self.theta_errors.setdefault(channel, []).append(err)
+            self.theta_errors.setdefault(channel, ErrorStats()).add(err)
         if sig["DistValid"]:
             r_au = math.sqrt(sum(x * x for x in body.pos_m)) / self._au_m
-            self.dist_errors.setdefault(channel, []).append(float(sig["SunDistEst_AU"]) - r_au)
+            self.dist_errors.setdefault(channel, ErrorStats()).add(
+                float(sig["SunDistEst_AU"]) - r_au)
 
     # -- the run ---------------------------------------------------------------------------
     def execute(self) -> int:
@@ -1221,19 +1245,14 @@ class Run(Launcher):
     # -- summary ---------------------------------------------------------------------------
     def write_summary(self) -> dict[str, Any]:
         """``summary.json``: the figures of the run."""
-        import statistics
 
         st = self.world_status
         sim_s = st.sim_time_ns / 1e9 if st else 0.0
         started = self.run_wall_start or self.wall_start
         wall = max(self.wall_end - started, 1e-9)
 
-        def stats(xs: list[float]) -> dict[str, float] | None:
-            if not xs:
-                return None
-            return {"n": len(xs), "mean": statistics.fmean(xs),
-                    "rms": math.sqrt(statistics.fmean(x * x for x in xs)),
-                    "max_abs": max(abs(x) for x in xs)}
+        def stats(e: ErrorStats | None) -> dict[str, float] | None:
+            return e.summary() if e is not None else None
 
         stats_by_bus = self._bus_stats()
         final = self._final_bodies()
@@ -1275,9 +1294,9 @@ class Run(Launcher):
             # the Sail Agent's FSW_Agent reports: steps, turnings, winning layers, states
             "agent": {k: self.agent_tally[k] for k in sorted(self.agent_tally)} or None,
             "estimate_errors": {
-                name: {"theta_deg": stats(self.theta_errors.get(name, [])),
-                       "sun_distance_au": stats(self.dist_errors.get(name, [])),
-                       "stereo_range_m": stats(self.range_errors.get(name, []))}
+                name: {"theta_deg": stats(self.theta_errors.get(name)),
+                       "sun_distance_au": stats(self.dist_errors.get(name)),
+                       "stereo_range_m": stats(self.range_errors.get(name))}
                 for name in self.recorder.sail_names
             },
         }
@@ -1338,10 +1357,11 @@ class Run(Launcher):
                     st = unpack_stats(reply.ok.payload.to_bytes())
                 except ValueError:
                     continue
-                loads = [load for _, load in st.get("load_per_second", [])]
+                # over the whole run (the arbiter's per-second list is its last minute)
+                secs = int(st.get("load_seconds") or 0)
                 self.bus_stats[ch] = {
-                    "bus_load_mean": sum(loads) / len(loads) if loads else 0.0,
-                    "bus_load_max": max(loads, default=0.0),
+                    "bus_load_mean": int(st.get("busy_ns") or 0) / (secs * 1e9) if secs else 0.0,
+                    "bus_load_max": float(st.get("load_max") or 0.0),
                     "frames_delivered": st.get("frames_delivered"),
                     "rejected_total": st.get("rejected_total"),
                     "error_frames": st.get("error_frames"),

@@ -252,10 +252,11 @@ def test_the_plotted_figures_agree_with_the_runs_own_summary(real_run) -> None: 
     # Bus load from the exact bit count of every logged frame = the arbiter's own figure.
     secs, load = bus_load_per_second(rd, "sail0")
     assert len(secs) == RUN_S
-    assert float(np.mean(load[-60:])) == pytest.approx(s["buses"]["sail0"]["bus_load_mean"],
-                                                       rel=1e-9)
-    assert float(np.max(load[-60:])) == pytest.approx(s["buses"]["sail0"]["bus_load_max"],
-                                                      rel=1e-9)
+    # (the arbiter's figures are the whole run's: busy time over bus time, busiest second)
+    assert float(np.mean(load)) == pytest.approx(s["buses"]["sail0"]["bus_load_mean"],
+                                                 rel=1e-9)
+    assert float(np.max(load)) == pytest.approx(s["buses"]["sail0"]["bus_load_max"],
+                                                rel=1e-9)
     # Drag and lift as eq. (4)–(5) give them from the truth columns = what the world recorded.
     c = rd.bodies["sail0"]
     drag, lift = light_drag_lift(np.column_stack([c["x_m"], c["y_m"], c["z_m"]]),

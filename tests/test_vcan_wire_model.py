@@ -432,6 +432,22 @@ def test_determinism_with_seed() -> None:
     assert run(1) != run(2)
 
 
+def test_the_load_history_stays_bounded_and_keeps_the_runs_figures() -> None:
+    # A soak found one dict entry per second per bus: 2.6 M entries a month.
+    from hil.vcan.wire_model import LOAD_SECONDS_KEPT
+
+    w = bus("a", "b")
+    n = LOAD_SECONDS_KEPT + 200
+    for k in range(n):
+        w.submit("a", Frame(0x100, b"\x01" * (8 if k == 3 else 1)), k * S)
+        w.advance(k * S + 500 * MS)
+    loads = w.stats.load_per_second()
+    assert len(loads) == LOAD_SECONDS_KEPT and loads[-1][0] == n - 1
+    assert w.stats.seconds() == n
+    big = wire_bits(Frame(0x100, b"\x01" * 8)) * 1000 / 1e9  # second 3, long gone
+    assert w.stats.max_load() == pytest.approx(big)
+
+
 def test_load_per_second_matches_bits_over_bitrate() -> None:
     w = bus("a", "b", bitrate=250_000)
     frames = [Frame(0x100 + i % 50, bytes([i % 256]) * (i % 9)) for i in range(1000)]

@@ -889,6 +889,8 @@ class _Bus:
                 "state_changes": s.state_changes,
                 "detach_dropped": s.detach_dropped,
                 "busy_ns": s.busy_ns,
+                "load_max": s.max_load(),
+                "load_seconds": s.seconds(),
                 "load_per_second": s.load_per_second()[-RECENT_LOAD_SECONDS:],
                 "missed_barriers": self.missed_barriers,
                 "lockstep_rounds": self.rounds,

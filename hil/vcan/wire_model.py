@@ -209,6 +209,9 @@ class FaultRule:
         )
 
 
+LOAD_SECONDS_KEPT = 300  # per-second bus load kept by WireStats (the rest: its maximum)
+
+
 @dataclass
 class WireStats:
     """Counters of one wire. Bits count both rates; ``busy_ns`` is the bus-busy time."""
@@ -223,11 +226,25 @@ class WireStats:
     busy_ns: int = 0
     detach_dropped: int = 0  # queued frames discarded by detach()
     rejected: dict[str, int] = field(default_factory=dict)  # by SubmitStatus name
+    # Busy ns of the last LOAD_SECONDS_KEPT seconds with traffic, and the busiest second
+    # that fell out of them: a month-long run must not keep one entry per second (a soak
+    # found the arbiter growing 3.4 MiB per simulated hour).
     _busy_by_second: dict[int, int] = field(default_factory=dict, repr=False)
+    _max_dropped_ns: int = field(default=0, repr=False)
 
     def load_per_second(self) -> list[tuple[int, float]]:
-        """Bus load per whole second of wire time: (second index, busy fraction 0..1)."""
+        """Bus load per whole second of wire time, the last ``LOAD_SECONDS_KEPT`` seconds
+        that had traffic: (second index, busy fraction 0..1)."""
         return [(s, ns / 1e9) for s, ns in sorted(self._busy_by_second.items())]
+
+    def seconds(self) -> int:
+        """Whole seconds of wire time up to the last one with traffic (the mean load's
+        denominator: busy_ns / (seconds · 1 s))."""
+        return max(self._busy_by_second, default=-1) + 1
+
+    def max_load(self) -> float:
+        """The busiest whole second of the whole run, as a fraction (0..1)."""
+        return max(self._max_dropped_ns, *self._busy_by_second.values(), 0) / 1e9
 
     def _add_busy(self, a: int, b: int) -> None:
         self.busy_ns += b - a
@@ -237,6 +254,8 @@ class WireStats:
             cut = min(b, (sec + 1) * 1_000_000_000)
             by[sec] = by.get(sec, 0) + cut - a
             a = cut
+        while len(by) > LOAD_SECONDS_KEPT:
+            self._max_dropped_ns = max(self._max_dropped_ns, by.pop(min(by)))
 
 
 class _Pending:
