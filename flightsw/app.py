@@ -386,7 +386,9 @@ class FlightSoftware:
             self.steps = [*self.steps[-self.keep_steps + 1:], StepLog(now, d, fresh)]
         valid = fresh is not None and fresh.valid
         dist = fresh.sun_distance_au if valid and fresh is not None else None
-        if self.bulk_tx is not None and valid and fresh is not None and now is not None:
+        if (self.bulk_tx is not None and self.bulk_tx.phase is SenderPhase.WAITING and valid
+                and fresh is not None and now is not None
+                and len(self.survey) < MAX_TRANSFER_BYTES):  # the log of one transfer
             self.survey += struct.pack("<qfff", now, fresh.alpha_deg, fresh.beta_deg,
                                        fresh.irradiance_w_m2)
         # The agent's layers (AgentLayer: 5 safe, 7 avoid, 8 attract, 9 explore) share the

@@ -1245,7 +1245,6 @@ class Run(Launcher):
     # -- summary ---------------------------------------------------------------------------
     def write_summary(self) -> dict[str, Any]:
         """``summary.json``: the figures of the run."""
-
         st = self.world_status
         sim_s = st.sim_time_ns / 1e9 if st else 0.0
         started = self.run_wall_start or self.wall_start
