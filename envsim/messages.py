@@ -49,7 +49,9 @@ class SunSensorImage:
     """One exposure of a sail's sun-sensor CCD, as its windowed readout gives it.
 
     ``pixels`` is the ROI, row-major uint16 digital numbers, ``height × width``; its corner
-    is detector pixel (``roi_x0``, ``roi_y0``). No truth travels with it.
+    is detector pixel (``roi_x0``, ``roi_y0``). No truth travels with it. A 0 × 0 image
+    without pixels is an exposure lost on its way (the ``dropped_frame`` image fault): the
+    device reports nothing for it but knows the frame has passed.
     """
 
     KIND: ClassVar[int] = 0x21
@@ -83,7 +85,7 @@ class SunSensorImage:
             raise WireFormatError(f"SunSensorImage: {len(payload)} bytes is too short")
         _, _, t, exp, x0, y0, w, h, sat = cls._HEAD.unpack_from(payload)
         pixels = bytes(payload[cls._HEAD.size:])
-        if len(pixels) != 2 * w * h or w == 0 or h == 0:
+        if len(pixels) != 2 * w * h or (w == 0) != (h == 0):
             raise WireFormatError(f"SunSensorImage: {len(pixels)} pixel bytes for {w}×{h}")
         return cls(t, exp, x0, y0, w, h, sat, pixels)
 

@@ -247,6 +247,7 @@ class FlightSoftware:
         self.last_step_ns: int | None = None
         self.last_turn_ns: int | None = None
         self.last_cmd_ns: int | None = None  # the last ACT_TurnCmd, NONE included
+        self.hold_commands = 0  # NONE commands sent at the actuator's status (no step then)
         self.last_heartbeat_s: int | None = None
         self.steps: list[StepLog] = []
         self.keep_steps = 0  # tests set this to keep a history
@@ -624,6 +625,15 @@ class FlightSoftware:
             return out + self._step(record)
         self.hb.on_rx(rx, now)
         self.act.on_rx(rx, now)
+        if rx.name == "ACT_Status" and now is not None and self.boot_ns is not None \
+                and (self.last_cmd_ns is None or self.last_cmd_ns < now):
+            # No command yet this cycle (its sun record is late or lost, and the sensor is
+            # not quiet long enough for a beacon step): the actuator's status, mid-cycle,
+            # is the deadline for one, or a lockstep world waits out its frame deadline.
+            self.last_cmd_ns = now
+            self.hold_commands += 1
+            step = self.agent.config.step_deg if self.agent is not None else self.config.step_deg
+            out.append(self.codec.encode("ACT_TurnCmd", Turn=int(Turn.NONE), Step_deg=step))
         return out
 
 
@@ -641,6 +651,7 @@ def run(config: Config, bus: can.BusABC, stop: list[bool]) -> None:
     # One line for the bench's summary (hil.launcher reads the last STATS line of a log).
     p = fsw.plausibility
     stats: dict[str, Any] = {"incomplete_sun_records": fsw.sun.incomplete_records,
+                             "hold_commands": fsw.hold_commands,
                              "plausibility_alarms": dict(p.alarms) if p else None}
     if fsw.bulk_tx is not None:
         stats["bulk_sent"] = {"phase": fsw.bulk_tx.phase.value, "bytes": len(fsw.bulk_tx.data),

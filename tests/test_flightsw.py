@@ -209,6 +209,22 @@ def test_stereo_ranging_by_the_isosceles_triangle_once_converged() -> None:
     assert fsw.stereo_ranges[-1][1] == pytest.approx(1000.0, abs=2.0)
 
 
+def test_a_cycle_without_its_sun_record_still_commands_the_actuator() -> None:
+    # Without it, a lockstep world waited out its whole frame deadline (5 s of wall time)
+    # for the actuation of every frame whose record was lost.
+    fsw, sail = make(), Sail()
+    status = {"LastTurn": 0, "AckCounter": 0, "AckResult": 1, "Busy": 0, "Fault": 0,
+              "LastStep_deg": 0.0, "ExecutedCount": 0}
+    second(sail, fsw, 100, alpha=35.3)  # a record: the step commanded this cycle
+    assert [m for m in feed(fsw, [sail.frame("ACT_Status", **status)])
+            if m.arbitration_id == 0x0B0] == []
+    second(sail, fsw, 101, alpha=None)  # its record lost; not quiet long enough to step
+    out = feed(fsw, [sail.frame("ACT_Status", **status)])
+    assert turn_of(out) is Turn.NONE and fsw.hold_commands == 1
+    assert [m for m in feed(fsw, [sail.frame("ACT_Status", **status)])
+            if m.arbitration_id == 0x0B0] == []  # one per cycle
+
+
 def test_search_when_the_sun_is_out_of_view_then_rate_limit() -> None:
     fsw, sail = make(), Sail()
     assert turn_of(second(sail, fsw, 10, None) + feed(fsw, sail.sun(0, valid=0))) is Turn.CC

@@ -56,3 +56,18 @@ def test_truncated_truth_is_refused(cut: int) -> None:
         Truth.unpack(payload[:cut])
     with pytest.raises(WireFormatError):
         Truth.unpack(payload + b"\x00")
+
+
+def test_a_lost_exposure_is_a_0_by_0_image_and_half_empty_ones_are_refused() -> None:
+    # The world sends a dropped frame as 0 × 0; unpack refused it, so the sun sensor counted
+    # it malformed, never promised the frame's end, and the lockstep bus stood still until
+    # the world's deadline (5 s of wall time per dropped frame).
+    from envsim.messages import SunSensorImage
+
+    lost = SunSensorImage(7_000_000_000, 1000, 0, 0, 0, 0, 0, b"")
+    back = SunSensorImage.unpack(lost.pack())
+    assert (back.width, back.height, back.sim_time_ns) == (0, 0, 7_000_000_000)
+    with pytest.raises(WireFormatError):
+        SunSensorImage.unpack(SunSensorImage(0, 1000, 0, 0, 0, 4, 0, b"").pack())
+    with pytest.raises(WireFormatError):
+        SunSensorImage.unpack(SunSensorImage(0, 1000, 0, 0, 2, 2, 0, b"\0" * 6).pack())
