@@ -248,6 +248,7 @@ class FlightSoftware:
         self.last_turn_ns: int | None = None
         self.last_cmd_ns: int | None = None  # the last ACT_TurnCmd, NONE included
         self.hold_commands = 0  # NONE commands sent at the actuator's status (no step then)
+        self.commanded_since_status = True  # an ACT_TurnCmd since the last ACT_Status
         self.last_heartbeat_s: int | None = None
         self.steps: list[StepLog] = []
         self.keep_steps = 0  # tests set this to keep a history
@@ -383,6 +384,7 @@ class FlightSoftware:
         self.mode = d.mode if now is not None else Mode.BOOT
         self.last_step_ns = now
         self.last_cmd_ns = now
+        self.commanded_since_status = True
         if self.keep_steps:
             self.steps = [*self.steps[-self.keep_steps + 1:], StepLog(now, d, fresh)]
         valid = fresh is not None and fresh.valid
@@ -625,15 +627,19 @@ class FlightSoftware:
             return out + self._step(record)
         self.hb.on_rx(rx, now)
         self.act.on_rx(rx, now)
-        if rx.name == "ACT_Status" and now is not None and self.boot_ns is not None \
-                and (self.last_cmd_ns is None or self.last_cmd_ns < now):
-            # No command yet this cycle (its sun record is late or lost, and the sensor is
-            # not quiet long enough for a beacon step): the actuator's status, mid-cycle,
-            # is the deadline for one, or a lockstep world waits out its frame deadline.
-            self.last_cmd_ns = now
-            self.hold_commands += 1
-            step = self.agent.config.step_deg if self.agent is not None else self.config.step_deg
-            out.append(self.codec.encode("ACT_TurnCmd", Turn=int(Turn.NONE), Step_deg=step))
+        if rx.name == "ACT_Status" and now is not None and self.boot_ns is not None:
+            if not self.commanded_since_status:
+                # No command since the actuator's last status (this cycle's sun record is
+                # late or lost, and the sensor is not quiet long enough for a beacon step):
+                # its status, mid-cycle, is the deadline for one, or a lockstep world waits
+                # out its frame deadline for the actuation.
+                self.last_cmd_ns = now
+                self.hold_commands += 1
+                step = (self.agent.config.step_deg if self.agent is not None
+                        else self.config.step_deg)
+                out.append(self.codec.encode("ACT_TurnCmd", Turn=int(Turn.NONE),
+                                             Step_deg=step))
+            self.commanded_since_status = False
         return out
 
 

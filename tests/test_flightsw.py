@@ -221,8 +221,9 @@ def test_a_cycle_without_its_sun_record_still_commands_the_actuator() -> None:
     second(sail, fsw, 101, alpha=None)  # its record lost; not quiet long enough to step
     out = feed(fsw, [sail.frame("ACT_Status", **status)])
     assert turn_of(out) is Turn.NONE and fsw.hold_commands == 1
+    second(sail, fsw, 102, alpha=35.3)  # the record is back: its step commands the cycle
     assert [m for m in feed(fsw, [sail.frame("ACT_Status", **status)])
-            if m.arbitration_id == 0x0B0] == []  # one per cycle
+            if m.arbitration_id == 0x0B0] == [] and fsw.hold_commands == 1
 
 
 def test_search_when_the_sun_is_out_of_view_then_rate_limit() -> None:
