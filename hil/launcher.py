@@ -54,6 +54,8 @@ from hil.topology import Proc, processes
 STOP_GRACE_S = 5.0
 START_TIMEOUT_S = 120.0
 MEMORY_PERIOD_S = 5.0  # wall seconds between memory samples (memory.csv)
+# How a child ends when it was told to stop (clean exit, or SIGINT/SIGTERM not handled).
+STOPPED_EXIT_CODES = (0, -signal.SIGINT, -signal.SIGTERM)
 PR_SET_PDEATHSIG = 1
 INJECTED_ID0 = 1000  # ids of faults injected during a run (declared ones: their index)
 
@@ -484,11 +486,12 @@ class Recorder:
         with self._lock:
             self.frames[channel] = self.frames.get(channel, 0) + 1
             f = self._dumps.get(channel)
-            if f is not None:
+            if f is not None and not f.closed:  # a late delivery after close: counted only
                 f.write(line + "\n")
 
     def close(self) -> None:
         with self._lock:
+            self._tele = None  # what still arrives (a late callback) is not written
             if self._tele_file is not None:
                 self._tele_file.close()
             for f in self._dumps.values():
@@ -1083,7 +1086,12 @@ class Run(Launcher):
                     if st is not None and st.done:
                         self.outcome = "finished"
                         break
-                    if dead is not None:
+                    if dead is not None and dead.exit_code in STOPPED_EXIT_CODES:
+                        # A Ctrl-C on a terminal (or a SIGTERM to the process group) reaches
+                        # every child with the launcher: a child that stopped cleanly is
+                        # most likely that, so give the launcher's own handler a moment.
+                        self.stop_requested.wait(STOP_GRACE_S / 10)
+                    if dead is not None and not self.stop_requested.is_set():
                         self._report_dead(dead)
                         break
                     if self.stop_requested.is_set():

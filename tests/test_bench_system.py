@@ -110,12 +110,15 @@ def test_a_killed_process_is_reported_and_nothing_is_left_behind(hil_bench) -> N
     assert not any(_alive(p) for p in [*pids, bench.run.arbiter.pid])
 
 
-def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path) -> None:
+@pytest.mark.parametrize("to_group", [False, True], ids=["launcher", "terminal"])
+def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path, to_group: bool) -> None:
+    # "terminal": a Ctrl-C on a terminal reaches the whole foreground process group, the
+    # children with the launcher; a child that stopped for it is no process death.
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "hil", "run", SINGLE, "--no-report", "--set",
                              "run.duration_s=100000", "--out", str(out)],
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=to_group)
     try:
         # Wait for the first frames of truth (a signal in the file system, not a sleep).
         events = out / "events.jsonl"
@@ -128,7 +131,10 @@ def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path) -> None:
             else:
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=0.2)  # wakes at once if it exits
-        proc.send_signal(signal.SIGINT)
+        if to_group:
+            os.killpg(proc.pid, signal.SIGINT)  # its own session: only what this test started
+        else:
+            proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
