@@ -125,11 +125,13 @@ def box_view(sender_pos_m: np.ndarray, face_normal: np.ndarray, receiver_pos_m: 
     origin), or None when its face is turned away or unlit."""
     los = np.asarray(receiver_pos_m, float) - np.asarray(sender_pos_m, float)
     d = float(np.linalg.norm(los))
+    if d <= 0.0:
+        return None
     n = np.asarray(face_normal, float) / float(np.linalg.norm(face_normal))
     sun = -np.asarray(sender_pos_m, float) / float(np.linalg.norm(sender_pos_m))
     view = math.degrees(math.acos(max(-1.0, min(1.0, float(n @ los) / d))))
     incidence = math.degrees(math.acos(max(-1.0, min(1.0, float(n @ sun)))))
-    if view > MAX_VIEW_ANGLE_DEG or incidence >= 90.0 or d <= 0.0:
+    if view > MAX_VIEW_ANGLE_DEG or incidence >= 90.0:
         return None
     return ShutterView(distance_m=d, view_angle_deg=view, sun_irradiance_w_m2=irradiance_w_m2,
                        sun_incidence_deg=incidence)
