@@ -165,22 +165,29 @@ class DeviceProcess:
     def warm_up(self) -> None:
         """Run the device's compiled on-board processing once on a dark frame, so its
         first real frame costs what every later one does."""
-        if isinstance(self.logic, SunSensorDevice):
-            import numpy as np
+        import numpy as np
 
+        def frames(h: int, w: int, dn: int) -> list[np.ndarray]:
+            # Both array types numba compiles for: a writable one, and a read-only one as
+            # the wire gives it (np.frombuffer). Warmed with the writable one only, a
+            # device compiled for ~4 s in the middle of the run, on its first real frame,
+            # and the lockstep world missed a deadline (a stereo run that did not repeat).
+            a = np.full((h, w), dn, dtype=np.uint16)
+            ro = np.frombuffer(a.tobytes(), dtype=np.uint16).reshape(h, w)
+            return [a, ro]
+
+        if isinstance(self.logic, SunSensorDevice):
             from devices.sunsensor_optics import process_frame
 
             ds = self.logic.datasheet
-            process_frame(np.full((32, 32), ds.bias_dn, dtype=np.uint16), 0, 0, ds,
-                          exposure_s=1e-4)
+            for img in frames(32, 32, ds.bias_dn):
+                process_frame(img, 0, 0, ds, exposure_s=1e-4)
         if isinstance(self.logic, StereoDevice):
-            import numpy as np
-
             from devices.stereo_optics import measure_target
 
             sheet = self.logic.datasheet
-            measure_target(np.full((sheet.height_px, sheet.width_px), sheet.bias_dn,
-                                   dtype=np.uint16), 0, 0, sheet, None)
+            for img in frames(sheet.height_px, sheet.width_px, sheet.bias_dn):
+                measure_target(img, 0, 0, sheet, None)
 
     def promise(self, until_ns: int) -> None:
         """Tell a lockstep bus we send nothing unprompted before ``until_ns``."""
