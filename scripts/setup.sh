@@ -17,3 +17,6 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install --quiet --disable-pip-version-check --upgrade pip
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[dev,bench]'
+# Compile the numba kernels into their disk cache now, not in the middle of a first run
+# (a kernel compiled mid-frame can hold a lockstep world past its deadline; hil/precompile.py).
+.venv/bin/python -m hil.precompile
