@@ -259,15 +259,19 @@ def _measure(img: np.ndarray, top: int, k_sigma: float, sat_dn: float, margin: i
     prev_lo = 0
     prev_hi = 0
     overflow = False
+    # codes are integers: code > thr ⟺ code > ⌊thr⌋, an integer compare
+    thr_code = math.floor(thr)
     for i in range(rows):
         cur_lo = n_runs
-        # most rows hold nothing: one branch-free pass (vectorised) says so
-        row_max = 0
+        line = img[i]
+        # most rows hold nothing: one branch-free pass (vectorised, in the codes' own
+        # type) says so
+        row_max = line[0]
         for j in range(cols):
-            row_max = max(row_max, img[i, j])
-        j = 0 if row_max > thr else cols
+            row_max = max(row_max, line[j])
+        j = 0 if row_max > thr_code else cols
         while j < cols:
-            if img[i, j] <= thr:
+            if line[j] <= thr_code:
                 j += 1
                 continue
             j0 = j
@@ -275,11 +279,11 @@ def _measure(img: np.ndarray, top: int, k_sigma: float, sat_dn: float, margin: i
             svj = 0.0
             ns = 0
             pk = 0.0
-            while j < cols and img[i, j] > thr:
-                v = img[i, j] - bg
+            while j < cols and line[j] > thr_code:
+                v = line[j] - bg
                 sv += v
                 svj += v * j
-                ns += img[i, j] >= sat_dn
+                ns += line[j] >= sat_dn
                 pk = max(pk, v)
                 j += 1
             if n_runs == _MAX_RUNS:
@@ -374,10 +378,12 @@ def _measure(img: np.ndarray, top: int, k_sigma: float, sat_dn: float, margin: i
     sy = 0.0
     n_sum = 0.0
     for i in range(wi0, wi1 + 1):
+        line = img[i]
+        mask = other[i - wi0]
         for j in range(wj0, wj1 + 1):
-            if other[i - wi0, j - wj0]:
+            if mask[j - wj0]:
                 continue
-            v = img[i, j] - bg
+            v = line[j] - bg
             s0 += v
             sx += v * j
             sy += v * i

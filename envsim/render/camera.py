@@ -550,29 +550,38 @@ def _fill_background(flat: np.ndarray, k0: int, cdf: np.ndarray, guide: np.ndarr
     words = np.empty(n_words, np.uint64)
     _fill_words(words, n_words, next_u64, state)
     mask = np.uint64(_GUIDE_SIZE - 1)
-    shift = np.uint64(_GUIDE_BITS)
+    # each slice's code (a placeholder where it straddles a step) and whether it does
+    codes = np.empty(_GUIDE_SIZE, np.uint16)
+    straddles = np.empty(_GUIDE_SIZE, np.uint8)
+    for b in range(_GUIDE_SIZE):
+        codes[b] = k0 + max(guide[b], 0)
+        straddles[b] = guide[b] < 0
     pending = np.empty(n + 1, np.int64)  # pixels whose slice straddles a step of the CDF
     n_pending = 0
     whole = n // _PER_WORD
     for wi in range(whole):
+        # a pass of pure table look-ups, then the word again only if a slice straddles
         w = words[wi]
+        base = wi * _PER_WORD
+        hit = np.uint8(0)
         for s in range(_PER_WORD):
-            b = w & mask  # unsigned: a table index without wraparound checks
-            w = w >> shift
-            g = guide[b]
-            m = wi * _PER_WORD + s
-            flat[m] = k0 + g  # a placeholder where g < 0, replaced below
-            pending[n_pending] = m * _GUIDE_SIZE + np.int64(b)
-            n_pending += g < 0
-    if whole < n_words:
+            b = (w >> np.uint64(_GUIDE_BITS * s)) & mask  # unsigned: no wraparound checks
+            flat[base + s] = codes[b]
+            hit |= straddles[b]
+        if hit:
+            for s in range(_PER_WORD):
+                b = (w >> np.uint64(_GUIDE_BITS * s)) & mask
+                if straddles[b]:
+                    pending[n_pending] = (base + s) * _GUIDE_SIZE + np.int64(b)
+                    n_pending += 1
+    if whole < n_words:  # the last, partial word
         w = words[whole]
         for m in range(whole * _PER_WORD, n):
-            b = np.int64(w & mask)
-            w = w >> shift
-            g = guide[b]
-            flat[m] = k0 + max(g, 0)
-            pending[n_pending] = m * _GUIDE_SIZE + b
-            n_pending += g < 0
+            b = (w >> np.uint64(_GUIDE_BITS * (m - whole * _PER_WORD))) & mask
+            flat[m] = codes[b]
+            if straddles[b]:
+                pending[n_pending] = m * _GUIDE_SIZE + np.int64(b)
+                n_pending += 1
     for q in range(n_pending):
         m = pending[q] // _GUIDE_SIZE
         b = pending[q] % _GUIDE_SIZE
