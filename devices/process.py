@@ -85,6 +85,48 @@ def make_device(kind: str, cfg: dict[str, Any]) -> DeviceNode:
     raise ValueError(f"unknown device kind {kind!r}; expected one of {', '.join(KINDS)}")
 
 
+def warm_up_logic(logic: DeviceNode) -> None:
+    """Run the device's compiled on-board processing once on a dark frame, so its
+    first real frame costs what every later one does."""
+    import numpy as np
+
+    def frames(h: int, w: int, dn: int) -> list[np.ndarray]:
+        # Both array types numba compiles for: a writable one, and a read-only one as
+        # the wire gives it (np.frombuffer). Warmed with the writable one only, a
+        # device compiled for ~4 s in the middle of the run, on its first real frame,
+        # and the lockstep world missed a deadline (a stereo run that did not repeat).
+        a = np.full((h, w), dn, dtype=np.uint16)
+        ro = np.frombuffer(a.tobytes(), dtype=np.uint16).reshape(h, w)
+        return [a, ro]
+
+    if isinstance(logic, SunSensorDevice):
+        from devices.sunsensor_optics import process_frame
+
+        ds = logic.datasheet
+        for img in frames(32, 32, ds.bias_dn):
+            process_frame(img, 0, 0, ds, exposure_s=1e-4)
+        # The flash path too, on readouts as the wire gives them (without it, a sensor
+        # compiled for 2.6 s of CPU on its first flash frame with a cold cache)
+        from devices.flash_optics import detect_flash_image
+        from envsim.messages_optical import FlashImage
+
+        fs = logic.flash_datasheet
+        c = 7
+        yy, xx = np.mgrid[0:c, 0:c]
+        spot = fs.bias_dn + 400.0 * np.exp(-((xx - 3) ** 2 + (yy - 3) ** 2) / 2.0)
+        for cut in (np.zeros((0, c, c), np.uint16), spot.astype(np.uint16)[None]):
+            n = cut.shape[0]
+            msg = FlashImage.from_arrays(0, 100_000, 10.0, cut, np.full(n, 100),
+                                         np.full(n, 80), 0, (0.0, 0.0, 0.0), c)
+            detect_flash_image(FlashImage.unpack(msg.pack()), fs)
+    if isinstance(logic, StereoDevice):
+        from devices.stereo_optics import measure_target
+
+        sheet = logic.datasheet
+        for img in frames(sheet.height_px, sheet.width_px, sheet.bias_dn):
+            measure_target(img, 0, 0, sheet, None)
+
+
 class DeviceProcess:
     """Glue between one device's logic, its CAN bus and the world."""
 
@@ -163,31 +205,8 @@ class DeviceProcess:
                 self.logic.rejected += 1  # counted; the bus said no (bus-off, full queue)
 
     def warm_up(self) -> None:
-        """Run the device's compiled on-board processing once on a dark frame, so its
-        first real frame costs what every later one does."""
-        import numpy as np
-
-        def frames(h: int, w: int, dn: int) -> list[np.ndarray]:
-            # Both array types numba compiles for: a writable one, and a read-only one as
-            # the wire gives it (np.frombuffer). Warmed with the writable one only, a
-            # device compiled for ~4 s in the middle of the run, on its first real frame,
-            # and the lockstep world missed a deadline (a stereo run that did not repeat).
-            a = np.full((h, w), dn, dtype=np.uint16)
-            ro = np.frombuffer(a.tobytes(), dtype=np.uint16).reshape(h, w)
-            return [a, ro]
-
-        if isinstance(self.logic, SunSensorDevice):
-            from devices.sunsensor_optics import process_frame
-
-            ds = self.logic.datasheet
-            for img in frames(32, 32, ds.bias_dn):
-                process_frame(img, 0, 0, ds, exposure_s=1e-4)
-        if isinstance(self.logic, StereoDevice):
-            from devices.stereo_optics import measure_target
-
-            sheet = self.logic.datasheet
-            for img in frames(sheet.height_px, sheet.width_px, sheet.bias_dn):
-                measure_target(img, 0, 0, sheet, None)
+        """Load the device's compiled on-board processing now (:func:`warm_up_logic`)."""
+        warm_up_logic(self.logic)
 
     def promise(self, until_ns: int) -> None:
         """Tell a lockstep bus we send nothing unprompted before ``until_ns``."""

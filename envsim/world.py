@@ -47,7 +47,9 @@ from envsim.physics import drag_lift_components, light_accel, light_coefficients
 from envsim.render.flashes import (
     FlashModeParams,
     flash_background,
+    flash_exposure_s,
     flash_image_message,
+    render_flash_frame,
     render_seen_flashes,
 )
 from envsim.render.stereo import Asteroid, Led, RigPose, SailMirror, StereoScene, render_rig
@@ -248,6 +250,22 @@ class World:
             render_sun_sensor(np.array([0.0, 0.0, 1.0]), IRRADIANCE_1AU_W_M2,
                               sun_angular_radius_rad(1.0), self.sun_params[0],
                               np.random.default_rng(0))
+        if self.cfg.flash_link and self.cfg.sails:
+            # The flash path compiled on first use, in the middle of a run (14.9 s of CPU
+            # with a cold cache, and a missed deadline): the sun in the field (a guard) and
+            # out of it, a faint LED and a bright one, so every kernel of it is loaded.
+            exposure = flash_exposure_s(10.0, self.flash_mode)
+            rng = np.random.default_rng(0)
+            c30, s30 = math.cos(math.radians(30.0)), math.sin(math.radians(30.0))
+            for sun in ((s30, 0.0, c30), (1.0, 0.0, 0.0)):
+                bg = flash_background(np.array(sun), IRRADIANCE_1AU_W_M2,
+                                      sun_angular_radius_rad(1.0), self.sun_params[0],
+                                      self.flash_mode, exposure, 10.0)
+                # (render_seen_flashes is this on the seen flashes' arrays)
+                readout, _ = render_flash_frame(
+                    np.array([[0.1, 0.05, 1.0], [-0.2, 0.1, 1.0]]),
+                    np.array([exposure / 3000.0**2, exposure / 30.0**2]), bg, rng)
+                flash_image_message(readout, 0)
         rigs = [i for i, s in enumerate(self.cfg.sails) if "stereo" in s.devices]
         if rigs:  # the rig's kernels compile on first use (a minute with a cold cache)
             scene = StereoScene.at_distance((1.0, 0.0, 0.0), 1.0, asteroid=Asteroid(
