@@ -108,7 +108,7 @@ def warm_up_logic(logic: DeviceNode) -> None:
         # The flash path too, on readouts as the wire gives them (without it, a sensor
         # compiled for 2.6 s of CPU on its first flash frame with a cold cache)
         from devices.flash_optics import detect_flash_image
-        from envsim.messages_optical import FlashImage
+        from envsim.wire import FlashImage
 
         fs = logic.flash_datasheet
         c = 7
