@@ -83,6 +83,8 @@ NS = 1_000_000_000
 Vec = tuple[float, float, float]
 
 RULES = ("closest", "knn")
+EXPLORES = ("tack", "scan")
+SCAN_STEP_DEG = 30.0  # the scan's facing normal moves on by this once it gets there
 
 
 class AgentState(enum.IntEnum):
@@ -199,6 +201,7 @@ class AgentConfig:
     eval_s: float = 30.0
     max_turn_s: float = 200.0
     explore_dwell_s: float = 600.0
+    explore: str = "tack"
     track_timeout_s: float = 30.0
     led_range_sigma_1km: float = 0.0025  # relative, at 1 km; grows as (r / 1 km)^1.5
     v_max_m_s: float = 0.3
@@ -215,6 +218,8 @@ class AgentConfig:
     def __post_init__(self) -> None:
         if self.rule not in RULES:
             raise ConfigError(f"agent rule {self.rule!r}; expected one of {RULES}")
+        if self.explore not in EXPLORES:
+            raise ConfigError(f"agent explore {self.explore!r}; expected one of {EXPLORES}")
         if not 1 <= self.k_neighbours <= 32:
             raise ConfigError(f"k_neighbours {self.k_neighbours}; expected 1 … 32")
         if not 0.0 < self.close_radius_m < self.attract_radius_m:
@@ -392,6 +397,7 @@ class SailAgent:
         self.trial = _Trial(self._coast)
         self._last_plan_ns: int | None = None
         self._near: list[tuple[float, int, Track]] = []
+        self._scan_clock_deg = 0.0  # explore "scan": where the facing normal goes next
 
     # -- the state above the layers -------------------------------------------------------
     def command(self, state: AgentState) -> None:
@@ -576,10 +582,26 @@ class SailAgent:
             return AgentLayer.EXPLORE, c, f"explore towards #{ident} at {r:.0f} m: {why}"
         t = self.trial
         t.target = None
+        if self.config.explore == "scan":
+            return self._scan()
         if self.now_ns - t.start_ns >= self.config.explore_dwell_s * NS:
             new = self._draw(t.config)
             return AgentLayer.EXPLORE, new, f"explore: nothing in view, tack to {new.name}"
         return AgentLayer.EXPLORE, t.config, f"explore: nothing in view, holding {t.config.name}"
+
+    def _scan(self) -> tuple[AgentLayer, Configuration, str]:
+        """Explore "scan", with nothing in view: no force (edge-on, so the swarm does not
+        disperse on random tacks), the facing normal walked round the sun line in
+        ``SCAN_STEP_DEG`` steps, so that the sensor's ±60° field, which looks along the
+        opposite of the normal, sweeps every direction across the sun line."""
+        cur = self.trial.config
+        if cur.name.startswith("scan") and self.trial.reached_ns is not None:
+            self._scan_clock_deg = (self._scan_clock_deg + SCAN_STEP_DEG) % 360.0
+        clock = self._scan_clock_deg
+        if cur.name.startswith("scan") and cur.clock_deg == clock:
+            return AgentLayer.EXPLORE, cur, f"explore: nothing in view, scanning ({cur.name})"
+        new = Configuration(f"scan{clock:.0f}", 90.0, clock)
+        return AgentLayer.EXPLORE, new, f"explore: nothing in view, scan to {new.name}"
 
     # -- the knn rule's choice ------------------------------------------------------------
     def _plan(self, wants: list[tuple[Vec, Vec]], what: str) -> tuple[Configuration, str]:

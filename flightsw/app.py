@@ -173,9 +173,9 @@ class Config:
         if unknown:
             raise ConfigError(f"unknown agent key {unknown[0]!r}; expected: {sorted(known)}")
         for k, v in self.agent.items():
-            if k == "rule":
+            if k in ("rule", "explore"):
                 if not isinstance(v, str):
-                    raise ConfigError(f"agent.rule {v!r}; expected a string")
+                    raise ConfigError(f"agent.{k} {v!r}; expected a string")
             elif k == "partner":
                 if v is not None and (not isinstance(v, int) or isinstance(v, bool)):
                     raise ConfigError(f"agent.partner {v!r}; expected null or a sail id")

@@ -3,7 +3,8 @@
 A scenario is a TOML file (see ``scenarios/``) validated against :data:`SCHEMA` before
 anything starts. Every error names the file, the field, the bad value and what was expected;
 ``hil run`` prints it and exits with status 2, never a traceback. ``--set key=value``
-overrides any field by its dotted path (``run.duration_s=60``, ``sail.0.fsw.theta_deg=-20``);
+overrides any field by its dotted path (``run.duration_s=60``, ``sail.0.fsw.theta_deg=-20``;
+``*`` for every item of a list: ``sail.*.fsw.agent.rule=closest``);
 the value is read as a TOML value (``true``, ``1.5``, ``"text"``, ``[1, 2]``) or else kept as
 a string.
 
@@ -117,6 +118,8 @@ AGENT_SCHEMA: dict[str, Any] = {
     "spacing_m": _f(FLOAT, 250.0, 0.0, 1e6, lo_open=True, unit="m, the knn rule's spacing"),
     "eval_s": _f(FLOAT, 30.0, 1.0, 1e5, unit="s, the reward rule's judging time"),
     "explore_dwell_s": _f(FLOAT, 600.0, 1.0, 1e6, unit="s, a tack kept with nothing in view"),
+    # with nothing in view: a random tack (the paper's), or coast and scan the field round
+    "explore": _choice("tack", "scan"),
     "track_timeout_s": _f(FLOAT, 900.0, 1.0, 1e6,
                           unit="s of sail time a contact is kept without a new range (a "
                                "neighbour is re-measured once per message heard from it)"),
@@ -411,6 +414,10 @@ def apply_override(doc: dict[str, Any], parts: list[str], value: Any, text: str)
     node: Any = doc
     for i, part in enumerate(parts[:-1]):
         nxt = parts[i + 1]
+        if isinstance(node, list) and part == "*":  # every item: sail.*.fsw.theta_deg=-20
+            for k in range(len(node)):
+                apply_override(doc, [*parts[:i], str(k), *parts[i + 1:]], value, text)
+            return
         if isinstance(node, list):
             if not part.isdigit() or int(part) >= len(node):
                 raise ScenarioError("--set", text, f"{'.'.join(parts[: i + 1])}: no item "

@@ -205,3 +205,23 @@ def test_same_seed_same_decisions_and_bad_config_refused() -> None:
         AgentConfig(rule="nearest")
     with pytest.raises(ConfigError, match="close_radius_m"):
         AgentConfig(close_radius_m=9000.0)
+
+
+def test_scan_explore_coasts_and_sweeps_the_field_round_the_sun_line() -> None:
+    att = attitude_from_theta(math.radians(90.0))  # deployed edge-on, the sun out of view
+    agent = SailAgent(AgentConfig(explore="scan", step_deg=1.0), seed=3,
+                      state=AgentState.EXPLORE)
+    cones, sectors = [], set()
+    for t in range(900):
+        s = agent.step(at(float(t), sun=fix_from(att)))
+        assert s.layer is AgentLayer.EXPLORE and "scan" in s.reason, s.reason
+        att = turn(att, int(s.turn), math.radians(1.0))
+        boresight = att[:, 2]  # the sensor's +e3 in (ŝ, t̂, ĥ)
+        cones.append(math.degrees(float(cone_angle_rad(boresight))))
+        sectors.add(int(math.degrees(math.atan2(boresight[2], boresight[1])) % 360.0 // 30.0))
+    # Edge-on throughout (no light force: the swarm does not disperse while it looks) ...
+    assert max(abs(c - 90.0) for c in cones) <= 1.5
+    # ... and the ±60° field swept round: the boresight visited every 30° sector.
+    assert sectors == set(range(12))
+    with pytest.raises(ConfigError, match="explore"):
+        AgentConfig(explore="spin")

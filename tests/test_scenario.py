@@ -90,6 +90,16 @@ def test_overrides_by_dotted_path(tmp_path: Path) -> None:
         load(path, ["run.duration_s=-1"])
 
 
+def test_a_star_overrides_every_item_of_a_list() -> None:
+    sc = load(ROOT / "scenarios" / "grouping.toml",
+              ["sail.*.fsw.agent.rule=closest", "sail.*.fsw.agent.explore=tack"])
+    assert len(sc.sails) == 10
+    assert {(s["fsw"]["agent"]["rule"], s["fsw"]["agent"]["explore"]) for s in sc.sails} == {
+        ("closest", "tack")}
+    with pytest.raises(ScenarioError, match=r"explore: got 'spin'"):
+        load(ROOT / "scenarios" / "grouping.toml", ["sail.*.fsw.agent.explore=spin"])
+
+
 def test_scenario_as_run_round_trips(tmp_path: Path) -> None:
     sc = load(write(tmp_path, MINIMAL + "[[ball]]\nname='ball'\n"), ["sail.0.theta_deg=10"])
     again = validate(tomllib.loads(sc.to_toml()), "again")
