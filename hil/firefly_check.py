@@ -58,6 +58,7 @@ from dataclasses import asdict, dataclass, field
 from flightsw.firefly import (
     DEAD_TIME_NS,
     MAX_EXPOSURE_NS,
+    MAX_PAYLOAD,
     Firefly,
     FireflyConfig,
     Flash,
@@ -107,6 +108,12 @@ class Setup:
     latency: str = "bench"
     false_alarms: float = CHAIN_FALSE_ALARMS
     payload_bytes: int = 4
+
+    def __post_init__(self) -> None:
+        # Each message is told apart by its payload: sender index and a 16-bit counter.
+        if not 3 <= self.payload_bytes <= MAX_PAYLOAD:
+            raise ValueError(f"payload_bytes {self.payload_bytes}: expected 3 … {MAX_PAYLOAD} "
+                             "(the sender and a 16-bit counter tell each message apart)")
 
 
 @dataclass
