@@ -6,12 +6,22 @@ flight software's developers who want a run in a debugger, and for large swarms.
 is the same :class:`~hil.vcan.wire_model.WireModel` the arbiter runs; a node answers a
 frame at the instant the frame ends, and scheduled frames enter the wire at their time, so
 the order and timing on each bus are those of an ideal real-time system. Deterministic.
+
+``python -m hil.inprocess SCENARIO [--set KEY=VALUE]... [--every S] [--json]`` runs a
+scenario so, for long swarm experiments (an hour of ``grouping.toml`` in about 11 min
+here, against 20 on the bench): a line every ``--every`` simulated seconds (groups, the
+largest group's share, nearest-neighbour distances, collisions), then the swarm's
+``group`` block of ``summary.json`` (:class:`hil.launcher.SwarmMetrics`) as JSON.
 """
 
 from __future__ import annotations
 
+import argparse
 import heapq
 import itertools
+import json
+import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -28,7 +38,7 @@ from envsim.messages_optical import FlashSensorConfig, LedEmission
 from envsim.world import World, WorldConfig
 from flightsw.app import Config as FswConfig
 from flightsw.app import FlightSoftware
-from hil.scenario import Scenario
+from hil.scenario import Scenario, ScenarioError, load
 from hil.topology import device_config, fsw_config, world_config
 from hil.vcan.wire_model import Delivery, Frame, WireModel
 
@@ -206,3 +216,60 @@ class InProcessBench:
         for _ in range(n):
             self.step()
         return self.truths
+
+
+KEEP_TRUTHS = 1000  # frames of truth main() keeps (a long run would hold them all)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hil.inprocess``: see the module's docstring. Exit 2 on a bad scenario."""
+    p = argparse.ArgumentParser(prog="python -m hil.inprocess",
+                                description="Run a scenario in one process (no zenoh, no "
+                                            "processes) and print its swarm metrics.")
+    p.add_argument("scenario")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--every", type=float, default=600.0, metavar="S",
+                   help="simulated seconds between progress lines (default 600)")
+    p.add_argument("--json", action="store_true", help="only the final JSON")
+    args = p.parse_args(argv)
+    try:
+        sc = load(args.scenario, args.set)
+        if not args.every > 0:
+            raise ScenarioError("--every", str(args.every), "expected > 0 simulated seconds")
+    except ScenarioError as exc:
+        print(f"hil.inprocess: {exc}", file=sys.stderr)
+        return 2
+    from hil.launcher import swarm_metrics_for
+
+    bench = InProcessBench(sc)
+    bench.world.warm_up()
+    swarm = swarm_metrics_for(sc)
+    frames = -(-bench.world.cfg.duration_ns // bench.frame_ns)
+    every = max(1, round(args.every * 1e9 / bench.frame_ns))
+    t0 = time.monotonic()
+    for k in range(1, frames + 1):
+        truth = bench.step()
+        row = swarm.update(truth)[0] if swarm is not None else {}
+        if len(bench.truths) > 2 * KEEP_TRUTHS:
+            del bench.truths[:-KEEP_TRUTHS]
+        if not args.json and (k % every == 0 or k == frames):
+            wall = time.monotonic() - t0
+            sim_s = truth.sim_time_ns / 1e9
+            line = f"t {sim_s:8.0f} s  wall {wall:6.0f} s ({sim_s / max(wall, 1e-9):5.1f}×)"
+            if row:
+                line += (f"  groups {row['group_groups_n']:2d}  share "
+                         f"{row['group_share']:.2f}  nn min {row['group_nn_min_m']:6.0f} m  "
+                         f"nn mean {row['group_nn_mean_m']:6.0f} m  collisions "
+                         f"{row['group_collisions_n']}")
+            print(line, flush=True)
+    out = {"scenario": str(args.scenario), "overrides": args.set,
+           "sim_seconds": frames * bench.frame_ns / 1e9,
+           "wall_seconds": round(time.monotonic() - t0, 1),
+           "group": swarm.summary() if swarm is not None else None,
+           "modes": {s["name"]: f.mode.name for s, f in zip(sc.sails, bench.fsw, strict=True)}}
+    print(json.dumps(out, indent=None if args.json else 2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -426,6 +426,21 @@ class SwarmMetrics:
         }
 
 
+def swarm_metrics_for(sc: Scenario) -> SwarmMetrics | None:
+    """The scenario's swarm metrics (``[swarm]``; ``auto``: on when some sail runs the
+    agent), or None when off or with fewer than 2 sails."""
+    sails = [s["name"] for s in sc.sails]
+    balls = sc.data["ball"]
+    sw = dict(sc.data["swarm"])
+    on = sw.pop("metrics")
+    if on == "auto":
+        on = "on" if any(s["fsw"]["behaviour"] == "agent" for s in sc.sails) else "off"
+    if on != "on" or len(sails) < 2:
+        return None
+    return SwarmMetrics(sails, sw, (balls[0]["name"], float(balls[0]["radius_m"]))
+                        if balls else None)
+
+
 @dataclass
 class Recorder:
     """Writes what the run produces as it comes: telemetry, candump logs, events."""
@@ -965,12 +980,7 @@ class Run(Launcher):
         outputs = self.sc.data["outputs"]
         sails = [s["name"] for s in self.sc.sails]
         balls = self.sc.data["ball"]
-        sw = dict(self.sc.data["swarm"])
-        on = sw.pop("metrics")
-        if on == "auto":
-            on = "on" if any(s["fsw"]["behaviour"] == "agent" for s in self.sc.sails) else "off"
-        swarm = SwarmMetrics(sails, sw, (balls[0]["name"], float(balls[0]["radius_m"]))
-                             if balls else None) if on == "on" and len(sails) >= 2 else None
+        swarm = swarm_metrics_for(self.sc)
         self.recorder = Recorder(self.out, sails, telemetry=outputs["telemetry"],
                                  candump=outputs["candump"], swarm=swarm)
         self.recorder.open()

@@ -102,3 +102,17 @@ def test_the_optical_link_in_process_matches_photometry() -> None:
     assert all(f.ok for f in flashes) and len(flashes) == len(heads)
     for f in flashes:
         assert f.signals["Irradiance_dBWm2"] == pytest.approx(10 * math.log10(4e-6), abs=0.1)
+
+
+def test_command_line_runs_a_scenario_and_refuses_a_bad_one(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from hil.inprocess import main
+
+    assert main([SCENARIO, "--set", "run.duration_s=20", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["sim_seconds"] == 20.0 and out["group"] is None  # one sail: no swarm
+    assert set(out["modes"]) == {"sail0"}
+    assert main([SCENARIO, "--set", "run.duration_s=-1"]) == 2
+    assert "run.duration_s: got -1" in capsys.readouterr().err
