@@ -84,7 +84,7 @@ Vec = tuple[float, float, float]
 
 RULES = ("closest", "knn")
 EXPLORES = ("tack", "scan")
-SCAN_STEP_DEG = 30.0  # the scan's facing normal moves on by this once it gets there
+SCAN_STEP_DEG = 60.0  # the scan's facing normal moves on by this (the field is ±60°)
 
 
 class AgentState(enum.IntEnum):
@@ -592,10 +592,13 @@ class SailAgent:
     def _scan(self) -> tuple[AgentLayer, Configuration, str]:
         """Explore "scan", with nothing in view: no force (edge-on, so the swarm does not
         disperse on random tacks), the facing normal walked round the sun line in
-        ``SCAN_STEP_DEG`` steps, so that the sensor's ±60° field, which looks along the
-        opposite of the normal, sweeps every direction across the sun line."""
-        cur = self.trial.config
-        if cur.name.startswith("scan") and self.trial.reached_ns is not None:
+        ``SCAN_STEP_DEG`` steps, each held ``explore_dwell_s`` once reached, so that the
+        sensor's ±60° field, which looks along the opposite of the normal, stares at every
+        direction across the sun line in turn. It stares rather than sweeps: a message's
+        flashes come over seconds, and the link decodes none while the receiver turns."""
+        cur, t = self.trial.config, self.trial
+        if cur.name.startswith("scan") and t.reached_ns is not None and (
+                self.now_ns - t.reached_ns >= self.config.explore_dwell_s * NS):
             self._scan_clock_deg = (self._scan_clock_deg + SCAN_STEP_DEG) % 360.0
         clock = self._scan_clock_deg
         if cur.name.startswith("scan") and cur.clock_deg == clock:

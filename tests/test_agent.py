@@ -7,6 +7,7 @@ conventions (frames, dead reckoning) are checked against the physics' independen
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 
@@ -209,19 +210,23 @@ def test_same_seed_same_decisions_and_bad_config_refused() -> None:
 
 def test_scan_explore_coasts_and_sweeps_the_field_round_the_sun_line() -> None:
     att = attitude_from_theta(math.radians(90.0))  # deployed edge-on, the sun out of view
-    agent = SailAgent(AgentConfig(explore="scan", step_deg=1.0), seed=3,
-                      state=AgentState.EXPLORE)
-    cones, sectors = [], set()
+    agent = SailAgent(AgentConfig(explore="scan", step_deg=1.0, explore_dwell_s=60.0),
+                      seed=3, state=AgentState.EXPLORE)
+    cones, sectors, turning = [], set(), []
     for t in range(900):
         s = agent.step(at(float(t), sun=fix_from(att)))
         assert s.layer is AgentLayer.EXPLORE and "scan" in s.reason, s.reason
         att = turn(att, int(s.turn), math.radians(1.0))
+        turning.append(s.turn is not Turn.NONE)
         boresight = att[:, 2]  # the sensor's +e3 in (ŝ, t̂, ĥ)
         cones.append(math.degrees(float(cone_angle_rad(boresight))))
         sectors.add(int(math.degrees(math.atan2(boresight[2], boresight[1])) % 360.0 // 30.0))
     # Edge-on throughout (no light force: the swarm does not disperse while it looks) ...
     assert max(abs(c - 90.0) for c in cones) <= 1.5
-    # ... and the ±60° field swept round: the boresight visited every 30° sector.
+    # ... the ±60° field taken round: the boresight visited every 30° sector ...
     assert sectors == set(range(12))
+    # ... in six 60° steps, each held still for the dwell (60 s) before the next.
+    still = [len(list(g)) for moving, g in itertools.groupby(turning) if not moving]
+    assert sum(n >= 60 for n in still) >= 5, still
     with pytest.raises(ConfigError, match="explore"):
         AgentConfig(explore="spin")
