@@ -161,6 +161,7 @@ class Configuration:
     cone_deg: float
     clock_deg: float = 0.0
     coast: bool = False
+    stare: bool = False  # the scan's: −e3 itself at this cone and clock (the sensor opposite)
 
     @functools.cached_property
     def normal_s(self) -> Vec:
@@ -301,6 +302,11 @@ class SunFrame:
         """A body vector in sun-frame components."""
         return (_dot(v_body, self.x), _dot(v_body, self.y), _dot(v_body, self.z))
 
+    def back_normal(self) -> Vec:
+        """−e3 (the face opposite the sensor) in the sun frame, never flipped: the facing
+        normal whenever the sensor looks sunward, and the same face when edge-on."""
+        return (-self.x[2], -self.y[2], -self.z[2])
+
     def facing_normal(self) -> Vec:
         """The sail normal turned away from the sun, in the sun frame."""
         n = (self.x[2], self.y[2], self.z[2])  # body e3 in the sun frame
@@ -397,7 +403,8 @@ class SailAgent:
         self.trial = _Trial(self._coast)
         self._last_plan_ns: int | None = None
         self._near: list[tuple[float, int, Track]] = []
-        self._scan_clock_deg = 0.0  # explore "scan": where the facing normal goes next
+        self._scan_clock_deg = 0.0  # explore "scan": where −e3 goes next (sun-frame clock)
+        self._frame = SunFrame.build(self.sun_body, self.north_body)
 
     # -- the state above the layers -------------------------------------------------------
     def command(self, state: AgentState) -> None:
@@ -424,6 +431,7 @@ class SailAgent:
             if x.sun.distance_au is not None and x.sun.distance_au > 0.0:
                 self.sun_distance_au = x.sun.distance_au
         frame = SunFrame.build(self.sun_body, self.north_body)
+        self._frame = frame
         self._sense(x, frame)
         self._near = sorted((self._range_now(t), i, t) for i, t in self.tracks.items())
         self.state = AgentState.SAFE if not x.devices_ok else self.mission_state
@@ -597,13 +605,16 @@ class SailAgent:
         direction across the sun line in turn. It stares rather than sweeps: a message's
         flashes come over seconds, and the link decodes none while the receiver turns."""
         cur, t = self.trial.config, self.trial
-        if cur.name.startswith("scan") and t.reached_ns is not None and (
+        if not cur.stare:  # a new scan starts where the sensor looks (edge-on from there)
+            n = self._frame.back_normal()
+            self._scan_clock_deg = round(math.degrees(math.atan2(n[2], n[1]))) % 360.0
+        elif t.reached_ns is not None and (
                 self.now_ns - t.reached_ns >= self.config.explore_dwell_s * NS):
             self._scan_clock_deg = (self._scan_clock_deg + SCAN_STEP_DEG) % 360.0
         clock = self._scan_clock_deg
-        if cur.name.startswith("scan") and cur.clock_deg == clock:
+        if cur.stare and cur.clock_deg == clock:
             return AgentLayer.EXPLORE, cur, f"explore: nothing in view, scanning ({cur.name})"
-        new = Configuration(f"scan{clock:.0f}", 90.0, clock)
+        new = Configuration(f"scan{clock:.0f}", 90.0, clock, stare=True)
         return AgentLayer.EXPLORE, new, f"explore: nothing in view, scan to {new.name}"
 
     # -- the knn rule's choice ------------------------------------------------------------
@@ -655,6 +666,8 @@ class SailAgent:
 
     # -- servo ----------------------------------------------------------------------------
     def _miss(self, frame: SunFrame, config: Configuration) -> float:
+        if config.stare:  # edge-on the facing normal's sign is moot; the sensor's is not
+            return 1.0 - _dot(frame.back_normal(), config.normal_s)
         n = frame.facing_normal()
         if config.coast:
             return abs(n[0])  # cos of the cone angle: 0 edge-on

@@ -225,7 +225,9 @@ def test_scan_explore_coasts_and_sweeps_the_field_round_the_sun_line() -> None:
     assert max(abs(c - 90.0) for c in cones) <= 1.5
     # ... the ±60° field taken round: the boresight visited every 30° sector ...
     assert sectors == set(range(12))
-    # ... in six 60° steps, each held still for the dwell (60 s) before the next.
+    # ... in six 60° steps, each held still for the dwell (60 s) before the next, the
+    # first where it was deployed (ahead along the orbit: no turning to begin with).
+    assert not any(turning[:60])
     still = [len(list(g)) for moving, g in itertools.groupby(turning) if not moving]
     assert sum(n >= 60 for n in still) >= 5, still
     with pytest.raises(ConfigError, match="explore"):
