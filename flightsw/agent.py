@@ -15,7 +15,9 @@ which the highest layer with an opinion inhibits the ones below it::
 * **attract** — the closest neighbour or the ball inside the attraction sphere (rule
   ``closest``, the paper's), or the k nearest sails (rule ``knn``, see below);
 * **explore** — a random configuration, kept while it brings the nearest thing in view
-  closer, re-chosen otherwise; with nothing in view, re-chosen every ``explore_dwell_s``.
+  closer, re-chosen otherwise; with nothing in view, re-chosen every ``explore_dwell_s``
+  (``explore = "tack"``, the paper's), or (``"scan"``) edge-on, no force, the sensor's
+  field stepped round the sun line 60° at a time, ``explore_dwell_s`` at each step.
 
 A *configuration* is a sail orientation and tack: a direction of the sail's facing normal
 in the sun frame (below), i.e. a direction of its light force, or ``coast`` (edge-on, no
@@ -84,7 +86,7 @@ Vec = tuple[float, float, float]
 
 RULES = ("closest", "knn")
 EXPLORES = ("tack", "scan")
-SCAN_STEP_DEG = 60.0  # the scan's facing normal moves on by this (the field is ±60°)
+SCAN_STEP_DEG = 60.0  # the scan moves −e3 on by this round the sun line (field: ±60°)
 
 
 class AgentState(enum.IntEnum):
@@ -599,11 +601,11 @@ class SailAgent:
 
     def _scan(self) -> tuple[AgentLayer, Configuration, str]:
         """Explore "scan", with nothing in view: no force (edge-on, so the swarm does not
-        disperse on random tacks), the facing normal walked round the sun line in
-        ``SCAN_STEP_DEG`` steps, each held ``explore_dwell_s`` once reached, so that the
-        sensor's ±60° field, which looks along the opposite of the normal, stares at every
-        direction across the sun line in turn. It stares rather than sweeps: a message's
-        flashes come over seconds, and the link decodes none while the receiver turns."""
+        disperse on random tacks), −e3 walked round the sun line in ``SCAN_STEP_DEG``
+        steps, each held ``explore_dwell_s`` once reached, so that the sensor's ±60° field
+        (about +e3) stares at every direction across the sun line in turn. It stares rather
+        than sweeps: a message's flashes come over seconds, and the link decodes none while
+        the receiver turns."""
         cur, t = self.trial.config, self.trial
         if not cur.stare:  # a new scan starts where the sensor looks (edge-on from there)
             n = self._frame.back_normal()

@@ -254,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
             del bench.truths[:-KEEP_TRUTHS]
         if not args.json and (k % every == 0 or k == frames):
             wall = time.monotonic() - t0
-            sim_s = truth.sim_time_ns / 1e9
+            sim_s = k * bench.frame_ns / 1e9  # simulated time at the end of frame k
             line = f"t {sim_s:8.0f} s  wall {wall:6.0f} s ({sim_s / max(wall, 1e-9):5.1f}×)"
             if row:
                 line += (f"  groups {row['group_groups_n']:2d}  share "
