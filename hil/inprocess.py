@@ -266,7 +266,11 @@ def main(argv: list[str] | None = None) -> int:
            "sim_seconds": frames * bench.frame_ns / 1e9,
            "wall_seconds": round(time.monotonic() - t0, 1),
            "group": swarm.summary() if swarm is not None else None,
-           "modes": {s["name"]: f.mode.name for s, f in zip(sc.sails, bench.fsw, strict=True)}}
+           "modes": {s["name"]: f.mode.name for s, f in zip(sc.sails, bench.fsw, strict=True)},
+           # the firefly link, per sail: hellos sent, messages decoded, neighbours tracked
+           "link": {s["name"]: {"hellos": f.hellos, "decoded": f.link_rx_count,
+                                "tracked": len(f.agent.tracks) if f.agent else None}
+                    for s, f in zip(sc.sails, bench.fsw, strict=True)}}
     print(json.dumps(out, indent=None if args.json else 2))
     return 0
 

@@ -113,6 +113,7 @@ def test_command_line_runs_a_scenario_and_refuses_a_bad_one(
     assert main([SCENARIO, "--set", "run.duration_s=20", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["sim_seconds"] == 20.0 and out["group"] is None  # one sail: no swarm
-    assert set(out["modes"]) == {"sail0"}
+    assert set(out["modes"]) == set(out["link"]) == {"sail0"}
+    assert out["link"]["sail0"]["decoded"] == 0  # no firefly link on this scenario
     assert main([SCENARIO, "--set", "run.duration_s=-1"]) == 2
     assert "run.duration_s: got -1" in capsys.readouterr().err
