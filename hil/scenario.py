@@ -124,6 +124,8 @@ AGENT_SCHEMA: dict[str, Any] = {
                           unit="s of sail time a contact is kept without a new range (a "
                                "neighbour is re-measured once per message heard from it)"),
     "replan_s": _f(FLOAT, 10.0, 1.0, 1e5, unit="s between the knn rule's choices"),
+    "led_range_sigma_1km": _f(FLOAT, 0.0025, 0.0, 10.0, lo_open=True,
+                              unit="relative σ of an LED range at 1 km (grows as r^1.5)"),
 }
 # Swarm metrics (hil.groups) the recorder computes from the truth every frame.
 SWARM_SCHEMA: dict[str, Any] = {
