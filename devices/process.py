@@ -86,8 +86,8 @@ def make_device(kind: str, cfg: dict[str, Any]) -> DeviceNode:
 
 
 def warm_up_logic(logic: DeviceNode) -> None:
-    """Run the device's compiled on-board processing once on a dark frame, so its
-    first real frame costs what every later one does."""
+    """Run the device's compiled on-board processing once on dark frames (and, for the
+    sun sensor, flash readouts), so its first real frame costs what every later one does."""
     import numpy as np
 
     def frames(h: int, w: int, dn: int) -> list[np.ndarray]:

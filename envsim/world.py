@@ -251,9 +251,10 @@ class World:
                               sun_angular_radius_rad(1.0), self.sun_params[0],
                               np.random.default_rng(0))
         if self.cfg.flash_link and self.cfg.sails:
-            # The flash path compiled on first use, in the middle of a run (14.9 s of CPU
-            # with a cold cache, and a missed deadline): the sun in the field (a guard) and
-            # out of it, a faint LED and a bright one, so every kernel of it is loaded.
+            # The flash path compiled on first use, in the middle of a run (10.3 s of CPU
+            # in a 30-s firefly run with a cold cache; a missed deadline in CI): the sun in
+            # the field (a guard) and out of it, a faint LED and a bright one, so every
+            # kernel of it is loaded.
             exposure = flash_exposure_s(10.0, self.flash_mode)
             rng = np.random.default_rng(0)
             c30, s30 = math.cos(math.radians(30.0)), math.sin(math.radians(30.0))
