@@ -132,6 +132,10 @@ class Contact(NamedTuple):
     ``bearing``: unit vector towards it in the sensor frame; ``range_m``: its measured
     range (LED intensity for a sail, the stereo rig for the ball); ``range_sigma_m``: that
     measurement's standard deviation, or None for the LED-ranging model of the config.
+    ``emitter_axis_s``: for an LED range, the emitter's LED axis (its body e3; LEDs on both
+    faces) in the sun frame, as its hello says. An LED seen ψ off its axis sends I₀ cosⁿψ,
+    so √(I₀/E) is long by cos^(−n/2)ψ; with the axis the agent takes that out (and widens
+    σ for the axis's error), without it it takes the range as given.
     """
 
     ident: int
@@ -139,19 +143,23 @@ class Contact(NamedTuple):
     range_m: float
     bearing: Vec
     range_sigma_m: float | None = None
+    emitter_axis_s: Vec | None = None
 
 
 @dataclass(frozen=True)
 class Senses:
     """Everything one step sees. ``time_ns``: the sail's own clock; ``sun``: None when the
     sun is out of view or the record is stale; ``devices_ok``: False when a device the
-    agent needs is lost (``lost`` names it)."""
+    agent needs is lost (``lost`` names it); ``hold``: the sail's LEDs are sending (its
+    hello): no turning now, so that the receivers range on a steady emitter whose axis
+    the hello states."""
 
     time_ns: int
     sun: SunFix | None
     contacts: tuple[Contact, ...] = ()
     devices_ok: bool = True
     lost: str = ""
+    hold: bool = False
 
 
 @dataclass(frozen=True)
@@ -205,8 +213,11 @@ class AgentConfig:
     max_turn_s: float = 200.0
     explore_dwell_s: float = 600.0
     explore: str = "tack"
-    track_timeout_s: float = 30.0
+    track_timeout_s: float = 200.0  # ≥ 3 hello periods (60 s): ranges come per hello
     led_range_sigma_1km: float = 0.0025  # relative, at 1 km; grows as (r / 1 km)^1.5
+    led_beam_exponent: float = 1.0  # the emitters' cosⁿψ beam (1: Lambertian)
+    led_axis_sigma_deg: float = 1.0  # error of a hello's LED axis (quantised, dead-reckoned)
+    led_min_cos: float = 0.2  # an LED range seen further off axis than this is not used
     v_max_m_s: float = 0.3
     brake_accel_m_s2: float = 5e-5
     response_s: float = 150.0
@@ -315,6 +326,24 @@ class SunFrame:
         return n if n[0] >= 0.0 else (-n[0], -n[1], -n[2])
 
 
+def pack_axis(axis_s: Vec) -> bytes:
+    """A unit vector in the sun frame as two bytes: its cone angle from ŝ (0 … 180° in 255
+    steps, 0.71°) and its clock angle about ŝ from +y towards +z (256 steps, 1.41°); the
+    worst error is √(0.35² + 0.70²) = 0.79° of arc. For a hello's LED axis."""
+    x, y, z = _unit(axis_s)
+    cone = math.degrees(math.acos(max(-1.0, min(1.0, x))))
+    clock = math.degrees(math.atan2(z, y)) % 360.0
+    return bytes((round(cone / 180.0 * 255.0), round(clock / 360.0 * 256.0) % 256))
+
+
+def unpack_axis(data: bytes) -> Vec:
+    """The unit vector :func:`pack_axis` packed (two bytes)."""
+    if len(data) != 2:
+        raise ValueError(f"an axis is 2 bytes, got {len(data)}")
+    c, k = math.radians(data[0] * 180.0 / 255.0), math.radians(data[1] * 360.0 / 256.0)
+    return (math.cos(c), math.sin(c) * math.cos(k), math.sin(c) * math.sin(k))
+
+
 # -- range tracking -----------------------------------------------------------------------
 class Track:
     """One contact, tracked by constant-velocity Kalman filters fed with its measurements.
@@ -416,6 +445,12 @@ class SailAgent:
             raise ConfigError("SAFE follows device health; command another state")
         self.mission_state = state
 
+    def led_axis_s(self) -> Vec:
+        """This sail's LED axis (body e3) in the sun frame, as the agent knows it now (its
+        last sun fix and every turning since): what its hello tells receivers."""
+        f = SunFrame.build(self.sun_body, self.north_body)
+        return (f.x[2], f.y[2], f.z[2])
+
     def nearest(self) -> tuple[int, float] | None:
         """The nearest tracked contact after the last step: (id, predicted range m)."""
         if not self._near:
@@ -447,6 +482,8 @@ class SailAgent:
         if turn is not Turn.NONE and self.last_turn_ns is not None \
                 and x.time_ns - self.last_turn_ns < NS:
             turn, servo_why = Turn.NONE, "rate limit: one turning per second"
+        if turn is not Turn.NONE and x.hold:
+            turn, servo_why = Turn.NONE, "holding still: the LEDs are sending"
         if turn is not Turn.NONE:
             self.last_turn_ns = x.time_ns
             self.sun_body = _rotate_into_body(self.sun_body, turn, self._step_rad)
@@ -459,15 +496,26 @@ class SailAgent:
         return self.config.led_range_sigma_1km * r * (g * math.sqrt(g) if g > 1.0 else 1.0)
 
     def _sense(self, x: Senses, frame: SunFrame) -> None:
+        cfg = self.config
         for c in x.contacts:
-            sigma = c.range_sigma_m if c.range_sigma_m is not None else self._led_sigma(
-                c.range_m)
-            tr = self.tracks.get(c.ident)
             b = frame.to_s(c.bearing)
+            z = c.range_m
+            sigma = c.range_sigma_m if c.range_sigma_m is not None else self._led_sigma(z)
+            if c.emitter_axis_s is not None:
+                # The emitter's LEDs face ±axis; this sail is at −b from it.
+                cos_psi = min(1.0, abs(_dot(c.emitter_axis_s, b)))
+                if cos_psi < cfg.led_min_cos:
+                    continue  # too far off axis: the range's error is unbounded
+                n = cfg.led_beam_exponent
+                z *= cos_psi ** (0.5 * n)
+                tan_psi = math.sqrt(max(0.0, 1.0 - cos_psi * cos_psi)) / cos_psi
+                axis = 0.5 * n * tan_psi * math.radians(cfg.led_axis_sigma_deg)
+                sigma = math.hypot(self._led_sigma(c.range_m) / c.range_m, axis) * z
+            tr = self.tracks.get(c.ident)
             if tr is None:
-                self.tracks[c.ident] = Track(c.kind, x.time_ns, c.range_m, sigma, b)
+                self.tracks[c.ident] = Track(c.kind, x.time_ns, z, sigma, b)
             else:
-                tr.update(x.time_ns, c.range_m, sigma, b)
+                tr.update(x.time_ns, z, sigma, b)
         timeout = self.config.track_timeout_s * NS
         for ident in [i for i, t in self.tracks.items() if x.time_ns - t.t_ns > timeout]:
             del self.tracks[ident]

@@ -64,7 +64,10 @@ from flightsw.agent import (
     SailAgent,
     Senses,
     SunFix,
+    Vec,
+    pack_axis,
     sun_body_from_fix,
+    unpack_axis,
 )
 from flightsw.behaviours import Behaviours, Decision, Inputs, Layer, Mode, Turn
 from flightsw.bulk import MAX_TRANSFER_BYTES, BulkReceiver, BulkSender, SenderPhase
@@ -262,7 +265,10 @@ class FlightSoftware:
                 seed=config.firefly_seed * 1000 + config.firefly_node_id,
                 led_intensity_w_sr=config.firefly_led_w_sr, led_sequences=True,
                 lead_symbols=1, contend_at_boot=True),
-                responder=self._answer)
+                responder=self._answer,
+                stamp=self._stamp if self.agent is not None else None)
+        # A neighbour's LED axis from its last hello: id → (its end, sail ns; the axis).
+        self._axes: dict[int, tuple[int, Vec]] = {}
         self.link_rx: list[tuple[int, Received]] = []  # (sail ns when decoded, message)
         self.link_rx_count = 0  # all of them, also past what link_rx keeps
         self.link_last: Message | None = None
@@ -313,8 +319,11 @@ class FlightSoftware:
             if n.range_m is None or self._fed_ns.get(ident) == n.last_seen_ns:
                 continue
             self._fed_ns[ident] = n.last_seen_ns
+            axis = self._axes.get(ident)
             out.append(Contact(ident, ContactKind.SAIL, n.range_m,
-                               sun_body_from_fix(SunFix(n.alpha_deg, n.beta_deg))))
+                               sun_body_from_fix(SunFix(n.alpha_deg, n.beta_deg)), None,
+                               axis[1] if axis is not None and axis[0] == n.last_seen_ns
+                               else None))
         return tuple(out)
 
     def _agent_step(self, fresh: SunRecord | None, now: int | None,
@@ -330,8 +339,9 @@ class FlightSoftware:
         sun = None
         if fresh is not None and fresh.valid:
             sun = SunFix(fresh.alpha_deg, fresh.beta_deg, fresh.sun_distance_au)
-        st = self.agent.step(Senses(now, sun, self._contacts(), ok, "" if ok
-                                    else self._lost(now)))
+        hold = self.firefly is not None and self.firefly.transmitting
+        st = self.agent.step(Senses(now, sun, self._contacts(), ok,
+                                    "" if ok else self._lost(now), hold))
         self.agent_last = st
         mode = Mode.SAFE if st.state is AgentState.SAFE else Mode.TRACK
         return Decision(st.turn, Layer.SAFE if st.layer is AgentLayer.SAFE else Layer.NONE,
@@ -510,11 +520,27 @@ class FlightSoftware:
             return
         self.next_hello_ns += round(c.firefly_hello_s * NS)
         me = c.firefly_node_id
-        ff.send(Message(me, BROADCAST, MsgType.DATA, bytes([me]), self.hellos & 3), now)
+        hello = bytes([me])
+        if self.agent is not None:  # and its LED axis, stamped again as it starts
+            hello += pack_axis(self.agent.led_axis_s())
+        ff.send(Message(me, BROADCAST, MsgType.DATA, hello, self.hellos & 3), now)
         if c.firefly_request_to is not None:
             ff.send(Message(me, c.firefly_request_to, MsgType.REQUEST, bytes([me]),
                             self.hellos & 3), now)
         self.hellos += 1
+
+    def _is_hello(self, m: Message) -> bool:
+        """An agent's hello: a broadcast DATA of its id and its LED axis (3 bytes)."""
+        return (m.dst == BROADCAST and m.type is MsgType.DATA and len(m.payload) == 3
+                and m.payload[0] == m.src)
+
+    def _stamp(self, m: Message) -> Message:
+        """A hello starting now states the LED axis now (the agent holds still until it
+        ends, see Senses.hold), not when it was queued."""
+        if self.agent is None or m.src != self.config.firefly_node_id or not self._is_hello(m):
+            return m
+        return Message(m.src, m.dst, m.type, m.payload[:1] + pack_axis(self.agent.led_axis_s()),
+                       m.seq)
 
     def _sequence_frames(self, seq: LedSequence) -> list[can.Message]:
         out = []
@@ -552,6 +578,8 @@ class FlightSoftware:
             return []
         ff.on_flash_frame(rec.frame_time_ns, rec.flashes, exposure_ns=rec.exposure_ns)
         for r in ff.received():
+            if self._is_hello(r.msg):
+                self._axes[r.msg.src] = (r.end_ns, unpack_axis(r.msg.payload[1:3]))
             self.link_rx_count += 1
             self.link_last = r.msg
             if len(self.link_rx) < LINK_RX_KEEP:

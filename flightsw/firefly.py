@@ -896,8 +896,14 @@ class Firefly:
     """One sail's firefly link: decoder, medium access, neighbour table."""
 
     def __init__(self, config: FireflyConfig,
-                 responder: Callable[[Message], bytes] | None = None) -> None:
+                 responder: Callable[[Message], bytes] | None = None,
+                 stamp: Callable[[Message], Message] | None = None) -> None:
+        """``responder``: a service request's answer payload; ``stamp``: called with each
+        message (answers aside) as its transmission starts, it may return the message with
+        its payload brought up to date (a hello's attitude, say, which must describe the
+        emitter while it flashes, not when the message was queued)."""
         self.config = config
+        self.stamp = stamp
         self.decoder = FlashDecoder(config.symbol_ns, config.gate_deg, config.frame_period_ns)
         self.counters = FireflyCounters()
         self.responder = responder if responder is not None else (lambda m: m.payload)
@@ -938,6 +944,11 @@ class Firefly:
     def neighbours(self) -> dict[int, Neighbour]:
         """Every sail heard from, by id."""
         return dict(self._neighbours)
+
+    @property
+    def transmitting(self) -> bool:
+        """A transmission of this sail's is under way (its LEDs are flashing a message)."""
+        return self._tx is not None
 
     @property
     def queued(self) -> int:
@@ -1032,6 +1043,8 @@ class Firefly:
 
     def _start(self, rec: SentRecord, now: int, answer: bool) -> None:
         cfg = self.config
+        if self.stamp is not None and not answer:
+            rec.msg = self.stamp(rec.msg)
         symbols = (0,) * cfg.lead_symbols + encode_symbols(rec.msg)
         intervals = on_intervals(symbols, now, cfg.symbol_ns)
         first = now + cfg.lead_symbols * cfg.symbol_ns

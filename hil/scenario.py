@@ -126,6 +126,14 @@ AGENT_SCHEMA: dict[str, Any] = {
     "replan_s": _f(FLOAT, 10.0, 1.0, 1e5, unit="s between the knn rule's choices"),
     "led_range_sigma_1km": _f(FLOAT, 0.0025, 0.0, 10.0, lo_open=True,
                               unit="relative σ of an LED range at 1 km (grows as r^1.5)"),
+    "led_beam_exponent": _f(FLOAT, 1.0, 0.0, 100.0,
+                            unit="n of the emitters' cosⁿψ LED beam, for the off-axis "
+                                 "correction of LED ranges (1: Lambertian)"),
+    "led_axis_sigma_deg": _f(FLOAT, 1.0, 0.0, 90.0,
+                             unit="deg, the error of the LED axis a hello states"),
+    "led_min_cos": _f(FLOAT, 0.2, 0.0, 1.0,
+                      unit="cos ψ below which an LED range (seen that far off the emitter's "
+                           "axis) is not used"),
 }
 # Swarm metrics (hil.groups) the recorder computes from the truth every frame.
 SWARM_SCHEMA: dict[str, Any] = {

@@ -25,6 +25,8 @@ from flightsw.agent import (
     SailAgent,
     Senses,
     SunFix,
+    pack_axis,
+    unpack_axis,
 )
 from flightsw.behaviours import Turn
 
@@ -232,3 +234,70 @@ def test_scan_explore_coasts_and_sweeps_the_field_round_the_sun_line() -> None:
     assert sum(n >= 60 for n in still) >= 5, still
     with pytest.raises(ConfigError, match="explore"):
         AgentConfig(explore="spin")
+
+
+def _led_range_case(theta_deg: float, elev_deg: float) -> tuple[float, float, tuple, tuple]:
+    """envsim's optical channel: a face-on receiver at 1 AU and an emitter 1 km away, 40°
+    off the sun line, all 8 LEDs lit. Returns the true distance, √(I₀/E) from the face
+    that reaches the receiver, the bearing in the receiver's sensor frame and the
+    emitter's LED axis (e3) in the local frame (the agents' common sun frame)."""
+    from envsim.messages_optical import LedEmission
+    from envsim.optical import Emitter, OpticalBody, flashes_seen
+
+    au = 149_597_870_700.0
+    rx_pos = np.array([au, 0.0, 0.0])
+    d_true = 1000.0
+    u = np.array([-math.cos(math.radians(40.0)), math.sin(math.radians(40.0)), 0.0])
+    em_att = attitude_from_theta(math.radians(theta_deg), math.radians(elev_deg))
+    em = Emitter(OpticalBody.from_arrays(rx_pos + d_true * u, em_att),
+                 [LedEmission(0, -1, 0xFF, 100.0, (1.0,) * 8)])
+    rx = OpticalBody.from_arrays(rx_pos, attitude_from_theta(0.0))
+    seen = flashes_seen([em], rx, 0, 10_000_000)
+    assert seen and len({f.led // 4 for f in seen}) == 1  # one face lights the receiver
+    e = sum(f.irradiance_w_m2 for f in seen)
+    raw = math.sqrt(len(seen) * 1.0 / e)
+    b = seen[0].direction_sensor
+    return d_true, raw, b, tuple(float(c) for c in em_att[:, 2])
+
+
+@pytest.mark.parametrize("theta_deg, elev_deg", [(0.0, 0.0), (30.0, 0.0), (60.0, 20.0),
+                                                 (-50.0, -30.0), (75.0, 0.0)])
+def test_led_range_is_corrected_for_the_emitters_axis(theta_deg: float,
+                                                      elev_deg: float) -> None:
+    d_true, raw, b, axis = _led_range_case(theta_deg, elev_deg)
+    # Without the hello's axis the range is taken as measured: long by 1/√cos ψ.
+    plain = SailAgent(AgentConfig())
+    plain.step(at(0.0, (Contact(2, ContactKind.SAIL, raw, b),)))
+    assert plain.tracks[2].range_m == pytest.approx(raw)
+    # With the axis, packed into the hello's two bytes and unpacked, it is the distance.
+    agent = SailAgent(AgentConfig())
+    agent.step(at(0.0, (Contact(2, ContactKind.SAIL, raw, b, None,
+                                unpack_axis(pack_axis(axis))),)))
+    cos_psi = d_true ** 2 / raw ** 2
+    if cos_psi < agent.config.led_min_cos:
+        assert 2 not in agent.tracks  # too far off axis: not used
+        return
+    err = agent.tracks[2].range_m / d_true - 1.0
+    tan_psi = math.sqrt(1.0 - cos_psi ** 2) / cos_psi
+    assert abs(err) <= 1e-4 + 0.5 * tan_psi * math.radians(0.8)
+    if cos_psi < 0.98:
+        assert abs(raw / d_true - 1.0) > 5 * abs(err)
+
+
+def test_led_axis_packs_to_two_bytes_within_a_degree() -> None:
+    rng = np.random.default_rng(3)
+    for v in rng.normal(size=(2000, 3)):
+        v = tuple(v / np.linalg.norm(v))
+        w = unpack_axis(pack_axis(v))
+        assert math.degrees(math.acos(min(1.0, float(np.dot(v, w))))) <= 0.79
+    with pytest.raises(ValueError, match="2 bytes"):
+        unpack_axis(b"\x01")
+
+
+def test_no_turning_while_the_leds_send() -> None:
+    agent = SailAgent(AgentConfig(rule="knn"), seed=1)
+    held = agent.step(Senses(0, FACE, (sail(2, 60.0),), hold=True))
+    assert held.layer is AgentLayer.AVOID and held.turn is Turn.NONE
+    assert "holding still" in held.reason
+    free = agent.step(Senses(NS, FACE, (sail(2, 59.0),)))
+    assert free.turn is not Turn.NONE

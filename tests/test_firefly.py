@@ -381,3 +381,29 @@ def test_neighbour_table_gives_range_by_inverse_square() -> None:
     assert nb.irradiance_w_m2 == pytest.approx(e, rel=1e-6)
     assert nb.range_m == pytest.approx(math.sqrt(4.0 / e), rel=1e-6)  # 1000 m
     assert (nb.alpha_deg, nb.beta_deg) == pytest.approx(net.bearing[0])
+
+
+def test_stamp_brings_a_message_up_to_date_as_it_starts() -> None:
+    """A queued message is sent as the stamp makes it at its start (a hello's attitude
+    must describe the emitter while it flashes); answers are not stamped; the kernel says
+    when its LEDs are sending."""
+    net = Net(2, seed=5)
+    a, b = net.ff
+    stamped: list[int] = []
+
+    def stamp(m: Message) -> Message:
+        stamped.append(a._now)
+        return Message(m.src, m.dst, m.type, b"new", m.seq)
+
+    a.stamp = stamp
+    net.run_until(3 * NS)
+    a.send(Message(1, 0xFF, MsgType.DATA, b"old"), net.sail(0, net.t))
+    assert not a.transmitting and not stamped
+    net.run_until(net.t + 2 * P)
+    assert a.transmitting and len(stamped) == 1
+    end = net._sim(0, a.log[-1].end_ns)
+    net.run_until(end + 3 * NS)
+    a.poll(net.sail(0, net.t))
+    assert not a.transmitting
+    assert [r.msg.payload for r in b.received()] == [b"new"]
+    assert a.sent[-1].msg.payload == b"new" and a.log[-1].msg.payload == b"new"

@@ -15,6 +15,7 @@ import pytest
 
 from devices.icd import dbc_path, encode_with_crc, load_database
 from flightsw import ConfigError
+from flightsw.agent import pack_axis, unpack_axis
 from flightsw.app import Config, FlightSoftware
 from flightsw.behaviours import Layer, Mode, Turn
 from flightsw.drivers import FlashRecord, FlashRecordDriver
@@ -579,3 +580,49 @@ def test_agent_goes_safe_only_when_a_device_is_lost() -> None:
     assert states[-1] == 3 and 3 in states
     (est,) = decoded(second(sail, fsw, 20, None), 0x410)
     assert est["Mode"] == int(Mode.SAFE) and est["Behaviour"] == 5
+
+
+def test_an_agents_hello_states_its_led_axis_and_it_holds_still_while_sending() -> None:
+    fsw, sail = make_agent(firefly_node_id=4, firefly_hello_s=100.0), Sail()
+    t0 = 5000 * NS
+    assert fsw.agent is not None and fsw.firefly is not None
+    sent, turns_while_sending = [], []
+    for s in range(0, 60):
+        out = link_second(sail, fsw, t0 + s * NS)
+        out += feed(fsw, [sail.heartbeat("ACT_Heartbeat", 3)])
+        axis_before = fsw.agent.led_axis_s()
+        out += feed(fsw, sail.sun(30.0, t_us=(t0 // 1000 + s * 1_000_000)))
+        seqs = sequences(out)
+        if seqs:
+            sent.append((axis_before, fsw.firefly.log[-1].msg, seqs[0]))
+        if fsw.firefly.transmitting and 0x0B0 in {m.arbitration_id for m in out}:
+            turns_while_sending.append(turn_of(out))
+    ((axis, msg, seq),) = sent
+    # The payload: its id, then its LED axis as it was when the light began (the agent had
+    # been turning away from the 30° sun until then).
+    assert msg.payload == bytes([4]) + pack_axis(axis)
+    want = (0, *encode_symbols(msg))
+    assert [(seq["bits"] >> k) & 1 for k in range(len(want))] == list(want)
+    assert turns_while_sending and set(turns_while_sending) == {Turn.NONE}
+
+
+def test_a_hello_with_an_axis_corrects_the_contacts_led_range() -> None:
+    fsw, sail = make_agent(), Sail()
+    t0 = 700 * NS
+    axis = (0.0, math.cos(math.radians(60.0)), math.sin(math.radians(60.0)))
+    msg = Message(2, BROADCAST, MsgType.DATA, b"\x02" + pack_axis(axis), seq=1)
+    start = t0 + 5 * NS + 50_000_000
+    ivs = [(start + k * 300_000_000, start + (k + 1) * 300_000_000)
+           for k, b in enumerate(encode_symbols(msg)) if b]
+    for s in range(0, 40):
+        link_second(sail, fsw, t0 + s * NS, [(-45.0, ivs)])
+        feed(fsw, [sail.heartbeat("ACT_Heartbeat", 3)])
+        feed(fsw, sail.sun(20.0, t_us=(t0 // 1000 + s * 1_000_000)))
+    assert fsw.agent is not None and fsw.firefly is not None
+    raw = fsw.firefly.neighbours()[2].range_m
+    assert raw is not None
+    (tr,) = fsw.agent.tracks.values()
+    cos_psi = abs(sum(a * b for a, b in zip(unpack_axis(pack_axis(axis)), tr.bearing_s,
+                                            strict=True)))
+    assert 0.2 < cos_psi < 0.95
+    assert tr.range_m == pytest.approx(raw * math.sqrt(cos_psi), rel=1e-3)
