@@ -20,7 +20,16 @@ second, what its devices would give it, computed from truth with the devices' no
 * the ball, ranged by the stereo rig while within ``ball_track_m``: δZ = Z²/(f·B)·δd with
   f = 1663 px, B = 1 m, δd = 0.1 px.
 
-It never sees velocity or position; it has its own clock (here: sim time). Printed per
+It never sees velocity or position; it has its own clock (here: sim time).
+
+The bench's limits can be switched on one by one, to see which one costs the grouping:
+``--view front`` (sails seen only inside the sun sensor's ±60° field about +e3; ``both``:
+a flash receiver on each face), ``--range-period 60 --hello 28`` (a range per hello,
+each 28 s long), ``--lambert`` (LED ranges long by 1/√cos ψ, the emitter's LED seen ψ
+off its axis), ``--attitude-in-hello`` (the hello states the emitter's axis, quantised
+to 0.8°, as at the hello's start; the agent corrects), ``--hold`` (no turning while the
+hello lasts), ``--disc`` (released in the orbit plane, as the bench's schema places
+sails) and ``--explore scan``. Printed per
 rule, over the seeds: the largest group's share at the end, the number of groups,
 collisions (sail–sail and sail–ball events), time to aggregate (≥ 95 % in one group), the
 largest group's RMS radius and the mean nearest-neighbour distance. Progress goes to
@@ -103,6 +112,14 @@ class StudyConfig:
     stereo_disparity_px: float = 0.1
     sun_fov_deg: float = 60.0
     metrics_every_s: int = 10
+    # The bench's limits, off by default (the study's ideal sensing):
+    view: str = "all"  # sails seen: "all" round, "front" (±sun_fov_deg of +e3), "both" faces
+    range_period_s: int = 0  # a sail's range only every this many s (its hello), 0: each s
+    lambert: bool = False  # ranges from an emitter seen ψ off its LEDs' axis: long by 1/√cosψ
+    attitude_in_hello: bool = False  # with lambert: hellos state the LED axis (to ~0.7°)
+    hello_s: int = 0  # with range_period_s: a hello lasts this long; its axis is its start's
+    hold: bool = False  # a sail does not turn while its hello lasts
+    disc: bool = False  # release in the orbit plane (the bench schema's), not a sphere
     agent: dict[str, Any] = field(default_factory=dict)  # other AgentConfig fields
 
     def __post_init__(self) -> None:
@@ -112,6 +129,11 @@ class StudyConfig:
             raise ConfigError(f"--hours {self.hours}: expected a positive duration")
         if self.spread_m < self.min_separation_m:
             raise ConfigError("spread_m must be at least min_separation_m")
+        if self.view not in ("all", "front", "both"):
+            raise ConfigError(f"view {self.view!r}: expected all, front or both")
+        if self.range_period_s < 0 or not 0 <= self.hello_s < max(1, self.range_period_s):
+            raise ConfigError(f"range_period_s {self.range_period_s}, hello_s "
+                              f"{self.hello_s}: expected ≥ 0 and 0 ≤ hello_s < the period")
 
     def agent_config(self, rule: str) -> AgentConfig:
         """The agent's config for ``rule`` with this scenario's spheres.
@@ -165,6 +187,8 @@ def _initial_offsets(cfg: StudyConfig, rng: np.random.Generator) -> FloatArray:
     out: list[FloatArray] = []
     for _ in range(100000):
         p = rng.uniform(-cfg.spread_m, cfg.spread_m, 3)
+        if cfg.disc:
+            p[2] = 0.0
         if np.linalg.norm(p) > cfg.spread_m or np.linalg.norm(p) < cfg.min_separation_m:
             continue
         if all(np.linalg.norm(p - q) >= cfg.min_separation_m for q in out):
@@ -198,6 +222,9 @@ class GroupingWorld:
         self.agents = [SailAgent(acfg, seed=seed * 1009 + i) for i in range(cfg.sails)]
         self.step_deg = acfg.step_deg
         self.cos_fov = math.cos(math.radians(cfg.sun_fov_deg))
+        # Each sail's hello phase (range_period_s): when in the period its range comes.
+        self.hello_phase = self.rng.integers(0, max(1, cfg.range_period_s), cfg.sails)
+        self.axis_at_start = self.sim.state.attitude[self.sail_idx][:, :, 2].copy()
 
     def senses(self) -> list[Senses]:
         """What every sail's devices report this second, from truth with noise."""
@@ -222,13 +249,42 @@ class GroupingWorld:
         bearing = bearing + rng.normal(size=bearing.shape) * sig_b[..., None]
         bearing /= np.linalg.norm(bearing, axis=-1, keepdims=True)
         sig_r = cfg.range_sigma_1km * rng_true * _growth(rng_true)
+        apparent = rng_true.copy()  # the range the irradiance gives (Lambertian emitters)
+        if cfg.lambert:
+            e3 = inertial_from_body[:, :, 2]  # (n, 3): each sail's LED axis (±e3 faces)
+            cos_psi = np.abs(np.einsum("jk,ijk->ij", e3, unit[:, :n]))  # emitter j → i
+            cos_psi[np.arange(n), np.arange(n)] = 1.0
+            stretch = 1.0 / np.sqrt(np.maximum(cos_psi, 1e-6))
+            apparent[:, :n] *= stretch
+            sig_r = cfg.range_sigma_1km * apparent * _growth(apparent)
         z = rng_true[:, n]
         sig_r[:, n] = z * z / (cfg.stereo_f_px * cfg.stereo_baseline_m) \
             * cfg.stereo_disparity_px
         meas = rng_true + rng.normal(size=rng_true.shape) * np.where(
             np.isfinite(sig_r), sig_r, 0.0)
-        seen = rng.random(rng_true.shape) < np.interp(rng_true, _P_DETECT_M, _P_DETECT)
+        if cfg.lambert:
+            meas[:, :n] *= stretch
+        seen = rng.random(rng_true.shape) < np.interp(apparent, _P_DETECT_M, _P_DETECT)
+        if cfg.view != "all":
+            bz = bearing[:, :n, 2]
+            seen[:, :n] &= (np.abs(bz) if cfg.view == "both" else bz) >= self.cos_fov
+        if cfg.range_period_s:
+            t_s = self.sim.t_ns // NS_PER_S
+            seen[:, :n] &= ((t_s + self.hello_phase) % cfg.range_period_s == 0)[None, :]
         seen[:, n] = rng_true[:, n] < cfg.ball_track_m
+        axis_l: list[Any] = [None] * n
+        hold = np.zeros(n, dtype=bool)
+        if cfg.range_period_s:
+            t_s = self.sim.t_ns // NS_PER_S
+            phase = (t_s + self.hello_phase) % cfg.range_period_s
+            begins = phase == (cfg.range_period_s - cfg.hello_s) % cfg.range_period_s
+            self.axis_at_start[begins] = att[begins, :, 2]  # stated as the hello begins
+            hold = phase >= cfg.range_period_s - cfg.hello_s if cfg.hold else hold
+        else:
+            self.axis_at_start = att[:, :, 2].copy()
+        if cfg.lambert and cfg.attitude_in_hello:  # e3 in the local (= sun) frame, quantised
+            axis = self.axis_at_start + rng.uniform(-0.0087, 0.0087, (n, 3))
+            axis_l = (axis / np.linalg.norm(axis, axis=-1, keepdims=True)).tolist()
         r_sun = np.linalg.norm(pos, axis=-1) / self.sim.constants.au_m
         noise = rng.normal(0.0, np.radians(cfg.sun_noise_deg), (n, 2))
         out = []
@@ -250,9 +306,11 @@ class GroupingWorld:
                     contacts.append(Contact(BALL_ID, ContactKind.BALL, meas_l[i][j],
                                             (b[0], b[1], b[2]), sig_l[i][j]))
                 else:
+                    ax = axis_l[j]
                     contacts.append(Contact(j, ContactKind.SAIL, meas_l[i][j],
-                                            (b[0], b[1], b[2])))
-            out.append(Senses(t_ns, sun, tuple(contacts)))
+                                            (b[0], b[1], b[2]), None,
+                                            None if ax is None else (ax[0], ax[1], ax[2])))
+            out.append(Senses(t_ns, sun, tuple(contacts), hold=bool(hold[i])))
         return out
 
 
@@ -353,13 +411,35 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="neighbours for the knn rule")
     p.add_argument("--spread", type=float, default=StudyConfig.spread_m, dest="spread_m",
                    help="initial spread radius, m")
+    p.add_argument("--view", default=StudyConfig.view, choices=("all", "front", "both"),
+                   help="sails seen all round (the study's), in the front sensor's field "
+                        "(the bench's), or by sensors on both faces")
+    p.add_argument("--range-period", type=int, default=0, dest="range_period_s",
+                   help="a sail's range only every this many s (the bench: its hello)")
+    p.add_argument("--lambert", action="store_true",
+                   help="LED ranges long by 1/√cos ψ off the emitter's axis (the bench's)")
+    p.add_argument("--attitude-in-hello", action="store_true",
+                   help="with --lambert: receivers correct cos ψ from the sender's attitude")
+    p.add_argument("--hello", type=int, default=0, dest="hello_s",
+                   help="with --range-period: a hello lasts this many s (the bench: 28); "
+                        "its axis is the one at its start")
+    p.add_argument("--hold", action="store_true",
+                   help="sails do not turn while their hello lasts (the bench's agents)")
+    p.add_argument("--disc", action="store_true",
+                   help="release in the orbit plane (the bench scenario's), not a sphere")
+    p.add_argument("--explore", choices=("tack", "scan"), default=None,
+                   help="the agent's explore (default: the agent's own, tack)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     args = p.parse_args(argv)
     try:
         rules = [r.strip() for r in args.rule.split(",") if r.strip()]
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
         cfg = replace(StudyConfig(), sails=args.sails, hours=args.hours,
-                      k_neighbours=args.k_neighbours, spread_m=args.spread_m)
+                      k_neighbours=args.k_neighbours, spread_m=args.spread_m,
+                      view=args.view, range_period_s=args.range_period_s,
+                      lambert=args.lambert, attitude_in_hello=args.attitude_in_hello,
+                      hello_s=args.hello_s, hold=args.hold, disc=args.disc,
+                      agent={} if args.explore is None else {"explore": args.explore})
         for r in rules:
             cfg.agent_config(r)
     except (ValueError, ConfigError, FlightSoftwareError) as exc:

@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from flightsw.agent import ContactKind
 from hil import ConfigError
 from hil.grouping_study import StudyConfig, run_study
 from hil.groups import (
@@ -139,3 +140,34 @@ def test_grouping_study_is_deterministic_per_seed() -> None:
     a, b = run_study(cfg, "knn", 9).row(), run_study(cfg, "knn", 9).row()
     a.pop("wall_s"), b.pop("wall_s")
     assert a == b
+
+
+def test_study_bench_limits_view_hello_period_and_lambertian_ranges() -> None:
+    """The study's bench-like senses: front field only, one range per hello period, LED
+    ranges long by 1/√cos ψ (ψ: off the emitter's e3, from the truth here), axes stated."""
+    from hil.grouping_study import GroupingWorld
+
+    cfg = StudyConfig(sails=6, disc=True, view="front", range_period_s=10, lambert=True,
+                      attitude_in_hello=True, hello_s=4, hold=True)
+    world = GroupingWorld(cfg, "knn", seed=2)
+    st = world.sim.state
+    pos = st.pos_m[world.sail_idx]
+    assert np.allclose(pos[:, 2] - st.pos_m[world.ball, 2], 0.0)  # the orbit plane
+    heard: dict[int, int] = {}
+    for _ in range(10):
+        for i, senses in enumerate(world.senses()):
+            assert senses.hold == ((world.sim.t_ns // 10**9 + world.hello_phase[i]) % 10 >= 6)
+            for c in senses.contacts:
+                if c.kind is not ContactKind.SAIL:
+                    continue
+                assert c.bearing[2] >= 0.5  # inside the front sensor's 60°
+                assert c.emitter_axis_s is not None
+                e3 = st.attitude[world.sail_idx[c.ident]][:, 2]
+                u = pos[i] - pos[c.ident]
+                d = float(np.linalg.norm(u))
+                cos_psi = abs(float(np.dot(e3, u / d)))
+                r = d / math.sqrt(cos_psi)  # the noise: 0.25 % × (r / 1 km)^1.5, 1σ
+                assert c.range_m == pytest.approx(r, rel=0.01 * max(1.0, r / 1000) ** 1.5)
+                heard[c.ident] = heard.get(c.ident, 0) + 1
+        world.sim.step(1)
+    assert heard and max(heard.values()) <= 6  # once per 10 s per receiver at most
