@@ -438,22 +438,25 @@ def _clamp(x: float, lo: float, hi: float) -> float:
 
 
 def flash_record(node: DeviceNode, result: FlashFrameResult,
-                 frame_time_sail_ns: int) -> list[can.Message]:
+                 frame_time_sail_ns: int, face: int = 0) -> list[can.Message]:
     """The ICD's flash record of one CCD frame: SUN_FlashFrame, then FlashCount × SUN_Flash
-    (FlashIndex 0 … FlashCount − 1), all with the header's Counter.
+    (FlashIndex 0 … FlashCount − 1), all with the header's Counter; ``face`` 1: the back
+    head's, SUN_BackFlashFrame and SUN_BackFlash (bearings in that head's frame).
 
     ``frame_time_sail_ns`` is the sail time at mid-exposure (FrameTime_us is its µs modulo
     2^32). Angles are clamped to ±60°, irradiance to −250 … 50 dBW/m².
     """
     flashes = result.flashes[:FLASH_COUNT_MAX]
-    head = node.encode("SUN_FlashFrame", FlashCount=len(flashes),
+    head_name, flash_name = (("SUN_FlashFrame", "SUN_Flash") if face == 0
+                             else ("SUN_BackFlashFrame", "SUN_BackFlash"))
+    head = node.encode(head_name, FlashCount=len(flashes),
                        FrameTime_us=(int(frame_time_sail_ns) // 1000) % 2**32,
                        Exposure_us=min(65535, round(result.exposure_s * 1e6)))
-    counter = node.last_counter("SUN_FlashFrame")
+    counter = node.last_counter(head_name)
     msgs = [head]
     for index, f in enumerate(flashes):
         msgs.append(node.encode(
-            "SUN_Flash", counter=counter, FlashIndex=index,
+            flash_name, counter=counter, FlashIndex=index,
             Alpha_deg=_clamp(math.degrees(f.alpha_rad), -_ANGLE_LIMIT_DEG, _ANGLE_LIMIT_DEG),
             Beta_deg=_clamp(math.degrees(f.beta_rad), -_ANGLE_LIMIT_DEG, _ANGLE_LIMIT_DEG),
             Irradiance_dBWm2=_clamp(f.irradiance_dbw_m2, *_DB_RANGE)))

@@ -286,11 +286,12 @@ class DeviceProcess:
             if img.camera == 1:
                 self.promise(img.sim_time_ns + self.frame_ns)
 
-    def on_flash_image(self, img: Any) -> None:
-        """A flash readout arrives (sun sensor in SUN_AND_FLASH mode)."""
+    def on_flash_image(self, img: Any, face: int = 0) -> None:
+        """A flash readout arrives (sun sensor in SUN_AND_FLASH mode; ``face`` 1: from its
+        back head)."""
         with self.lock:
             if isinstance(self.logic, SunSensorDevice):
-                self.send(self.logic.on_flash_image(img, self.last_tick_ns))
+                self.send(self.logic.on_flash_image(img, self.last_tick_ns, face))
 
     def on_shutter_rx(self, msg: Any) -> None:
         """What the messenger's receive camera saw (frames, samples or slot bits)."""
@@ -350,6 +351,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from envsim.wire import (
         Actuation,
+        BackFlashImage,
         ClockTick,
         EffectsDone,
         FlashImage,
@@ -427,6 +429,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             try:
                 if payload[:1] == bytes([FlashImage.KIND]):
                     dev.on_flash_image(FlashImage.unpack(payload))
+                elif payload[:1] == bytes([BackFlashImage.KIND]):
+                    dev.on_flash_image(BackFlashImage.unpack(payload), face=1)
                 else:
                     dev.on_image(SunSensorImage.unpack(payload))
             except ValueError:

@@ -103,9 +103,10 @@ class SunSensorDevice(DeviceNode):
         out, self.pending_effects = self.pending_effects, []
         return out
 
-    def on_flash_image(self, image: FlashImageLike, now_ns: int) -> list[Out]:
+    def on_flash_image(self, image: FlashImageLike, now_ns: int, face: int = 0) -> list[Out]:
         """A flash readout (exposure at ``image.sim_time_ns``) arriving at sim ``now_ns``:
-        the flash record, at ``latency`` after the later of the exposure's end and now."""
+        the flash record, at ``latency`` after the later of the exposure's end and now;
+        ``face`` 1 for the back head's readout (its record on SUN_BackFlash…)."""
         if self.mode != SunMode.SUN_AND_FLASH or self.state not in (NodeState.OPERATIONAL,
                                                                     NodeState.SAFE):
             return []
@@ -119,7 +120,7 @@ class SunSensorDevice(DeviceNode):
         at = base + self._flash_queued * FLASH_RECORD_SPACING_NS
         self._flash_queued += 1
         self.flash_records += 1
-        return [Out(m, at) for m in flash_record(self, result, mid)]
+        return [Out(m, at) for m in flash_record(self, result, mid, face)]
 
     def on_image(self, sim_ns: int, image: np.ndarray, roi_x0: int, roi_y0: int,
                  exposure_ns: int, frame_ns: int) -> list[Out]:

@@ -29,6 +29,7 @@ from envsim import WireFormatError
 __all__ = [
     "N_LEDS",
     "UNTIL_FURTHER_NOTICE",
+    "BackFlashImage",
     "FlashImage",
     "FlashSensorConfig",
     "LedEmission",
@@ -253,3 +254,11 @@ class FlashImage:
             parts.append(bytes(payload[at:at + s]))
             at += s
         return cls(t, exposure, k, c, dropped, gx, gy, gr, *parts)
+
+
+@dataclass(frozen=True)
+class BackFlashImage(FlashImage):
+    """A flash readout of the sun sensor's back head (its flash-only CCD on −e3): the same
+    layout as :class:`FlashImage`, its own kind, so that the device knows the head."""
+
+    KIND: ClassVar[int] = 0x43

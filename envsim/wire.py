@@ -236,6 +236,7 @@ __all__ += ["Actuation", "BodyTruth", "EffectsDone", "SunSensorImage", "Truth", 
 # The optical devices' messages (LEDs and flashes; the shutter bank's bulk link).
 from envsim.messages_optical import (  # noqa: E402
     UNTIL_FURTHER_NOTICE,
+    BackFlashImage,
     FlashImage,
     FlashSensorConfig,
     LedEmission,
@@ -247,8 +248,8 @@ from envsim.messages_shutter import (  # noqa: E402
     ShutterSamples,
 )
 
-__all__ += ["UNTIL_FURTHER_NOTICE", "FlashImage", "FlashSensorConfig", "LedEmission",
-            "ShutterBits", "ShutterFrames", "ShutterPattern", "ShutterSamples"]
+__all__ += ["UNTIL_FURTHER_NOTICE", "BackFlashImage", "FlashImage", "FlashSensorConfig",
+            "LedEmission", "ShutterBits", "ShutterFrames", "ShutterPattern", "ShutterSamples"]
 
 # The stereo camera rig's messages.
 from envsim.messages_stereo import StereoImage, StereoRigState  # noqa: E402

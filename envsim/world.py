@@ -39,10 +39,17 @@ from envsim.messages import (
     Truth,
     WorldStatus,
 )
-from envsim.messages_optical import FlashImage, FlashSensorConfig, LedEmission
+from envsim.messages_optical import BackFlashImage, FlashImage, FlashSensorConfig, LedEmission
 from envsim.messages_shutter import ShutterPattern, ShutterSamples
 from envsim.messages_stereo import StereoImage, StereoRigState
-from envsim.optical import Emitter, OpticalBody, flashes_seen, inertial_from_body, on_intervals
+from envsim.optical import (
+    Emitter,
+    OpticalBody,
+    SensorPose,
+    flashes_seen,
+    inertial_from_body,
+    on_intervals,
+)
 from envsim.physics import drag_lift_components, light_accel, light_coefficients
 from envsim.render.flashes import (
     FlashModeParams,
@@ -63,6 +70,10 @@ from envsim.sim import NS_PER_S, Simulation
 IRRADIANCE_1AU_W_M2 = 1361.0
 STATUS_PERIOD_S = 0.1  # wall seconds between progress statuses
 HOLD_LIMIT_S = 120.0  # a hold the bench never releases ends after this (wall) and is counted
+# The sun sensor's back head (a flash-only CCD on the −e3 face, [sail.sunsensor]
+# back_flash): turned 180° about e2, so its axes are x = −e1, y = e2, z = −e3.
+BACK_HEAD = SensorPose(rotation_body_from_sensor=(-1.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+                                                  0.0, 0.0, -1.0))
 
 
 @dataclass(frozen=True)
@@ -76,6 +87,7 @@ class SailSpec:
     reflectivity: float = 1.0
     devices: tuple[str, ...] = ("sunsensor", "actuator", "clock")
     sunsensor: dict[str, Any] = field(default_factory=dict)
+    back_flash: bool = False  # the sun sensor has a back head (flash frames on −e3)
 
 
 @dataclass(frozen=True)
@@ -199,7 +211,9 @@ class World:
         self.led_emissions: list[list[LedEmission]] = [[] for _ in range(n)]
         self.flash_cfg: list[FlashSensorConfig | None] = [None] * n
         self.flash_rngs = [np.random.default_rng([cfg.seed, i, 1]) for i in range(n)]
-        self._flash_bg: dict[int, tuple[Any, Any]] = {}
+        self.back_flash = [s.back_flash for s in cfg.sails]
+        self.back_flash_rngs = [np.random.default_rng([cfg.seed, i, 2]) for i in range(n)]
+        self._flash_bg: dict[tuple[int, int], tuple[Any, Any]] = {}
         self.flash_mode = FlashModeParams()
         # The shutter banks' light link (envsim.bulklink): patterns in, samples out.
         self.shutter_link = ShutterLink(n, cfg.seed)
@@ -335,29 +349,36 @@ class World:
         """Sail i's sun sensor set its flash frames (mode, timing, threshold)."""
         self.flash_cfg[i] = c
 
-    def _flash_background(self, i: int, c: FlashSensorConfig) -> Any:
+    def _flash_background(self, i: int, c: FlashSensorConfig, face: int = 0) -> Any:
         key = (self.sim.state.attitude[i].tobytes(), c.exposure_ns, c.threshold_sigma,
                round(self.irradiance_w_m2(i), 3))
-        cached = self._flash_bg.get(i)
+        cached = self._flash_bg.get((i, face))
         if cached is not None and cached[0] == key:
             return cached[1]
         r_au = float(np.linalg.norm(self.sim.state.pos_m[i])) / self.sim.constants.au_m
-        bg = flash_background(self.sun_direction_sensor(i), self.irradiance_w_m2(i),
+        sun = self.sun_direction_sensor(i)
+        if face:
+            sun = np.array([-sun[0], sun[1], -sun[2]])  # in the back head's frame
+        bg = flash_background(sun, self.irradiance_w_m2(i),
                               sun_angular_radius_rad(r_au), self.sun_params[i],
                               self.flash_mode, c.exposure_ns / NS_PER_S, c.threshold_sigma)
-        self._flash_bg[i] = (key, bg)
+        self._flash_bg[(i, face)] = (key, bg)
         return bg
 
-    def sense_flashes(self, i: int, t0_ns: int, t1_ns: int) -> list[FlashImage]:
+    def sense_flashes(self, i: int, t0_ns: int, t1_ns: int, face: int = 0) -> list[FlashImage]:
         """Sail i's flash frames whose exposures start in [t0, t1): every other sail's
-        LEDs through the optical channel, rendered as its flash-mode readout.
+        LEDs through the optical channel, rendered as its flash-mode readout; ``face`` 1:
+        the back head's (:data:`BACK_HEAD`, its own noise stream), as BackFlashImage, or
+        nothing if the sail's sensor has none.
 
         The geometry is the present one (bodies move millimetres between sails' LEDs in a
         frame); attitudes are those that held through the frame.
         """
         c = self.flash_cfg[i]
-        if c is None or c.mode != 2 or c.period_ns <= 0:
+        if c is None or c.mode != 2 or c.period_ns <= 0 or (face and not self.back_flash[i]):
             return []
+        pose, rng, cls = ((BACK_HEAD, self.back_flash_rngs[i], BackFlashImage) if face
+                          else (None, self.flash_rngs[i], FlashImage))
         st = self.sim.state
         emitters = [Emitter(OpticalBody.from_arrays(st.pos_m[j], st.attitude[j]),
                             self.led_emissions[j])
@@ -367,12 +388,21 @@ class World:
         out = []
         start = c.first_exposure_ns + k0 * c.period_ns
         while start < t1_ns:
-            seen = flashes_seen(emitters, receiver, start, c.exposure_ns)
-            readout, _ = render_seen_flashes(seen, self._flash_background(i, c),
-                                             self.flash_rngs[i])
-            out.append(flash_image_message(readout, start))
+            seen = flashes_seen(emitters, receiver, start, c.exposure_ns, pose)
+            readout, _ = render_seen_flashes(seen, self._flash_background(i, c, face), rng)
+            out.append(flash_image_message(readout, start, cls))
             start += c.period_ns
         return out
+
+    def sense_flash_heads(self, i: int, t0_ns: int, t1_ns: int) -> list[FlashImage]:
+        """:meth:`sense_flashes` of both heads, exposure by exposure: each front readout,
+        then the back head's of the same exposure (the device sends their records in that
+        order, and the flight software joins the two into one frame)."""
+        front = self.sense_flashes(i, t0_ns, t1_ns)
+        back = self.sense_flashes(i, t0_ns, t1_ns, face=1)
+        if not back:
+            return front
+        return [img for pair in zip(front, back, strict=True) for img in pair]
 
     def set_rig_state(self, i: int, state: StereoRigState) -> None:
         """Sail i's stereo rig: its pose and what it asks for in the frame of its time."""
@@ -724,7 +754,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if flash_to and t > 0:
                 for i, s in enumerate(cfg.sails):
                     if s.name in flash_to:
-                        for flash in world.sense_flashes(i, t - cfg.frame_ns, t):
+                        for flash in world.sense_flash_heads(i, t - cfg.frame_ns, t):
                             pub_sense[s.name].put(flash.pack())
                 world.prune_emissions(t - cfg.frame_ns)
             if pub_shutter and t > 0:

@@ -257,6 +257,8 @@ class FlightSoftware:
         self.keep_steps = 0  # tests set this to keep a history
         self.mode = Mode.BOOT
         self.flashes = FlashRecordDriver()
+        self.back_flashes = FlashRecordDriver(face=1)  # a sensor's back head, if it has one
+        self._pending_front: FlashRecord | None = None  # waiting for its back twin
         self.firefly: Firefly | None = None
         if config.firefly:
             self.firefly = Firefly(FireflyConfig(
@@ -320,8 +322,10 @@ class FlightSoftware:
                 continue
             self._fed_ns[ident] = n.last_seen_ns
             axis = self._axes.get(ident)
-            out.append(Contact(ident, ContactKind.SAIL, n.range_m,
-                               sun_body_from_fix(SunFix(n.alpha_deg, n.beta_deg)), None,
+            b = sun_body_from_fix(SunFix(n.alpha_deg, n.beta_deg))
+            if n.face == 1:  # the back head: x = −e1, y = e2, z = −e3
+                b = (-b[0], b[1], -b[2])
+            out.append(Contact(ident, ContactKind.SAIL, n.range_m, b, None,
                                axis[1] if axis is not None and axis[0] == n.last_seen_ns
                                else None))
         return tuple(out)
@@ -572,6 +576,28 @@ class FlightSoftware:
                                          Duration_us=cmd.duration_us))
         return out
 
+    def _on_front_record(self, rec: FlashRecord, now: int | None) -> list[can.Message]:
+        """A front-head record: fed at once, or, once the sensor has shown a back head,
+        held until the back head's record of the same exposure (they follow each other
+        on the bus) so that the decoder sees each frame once, both heads' flashes in it."""
+        out = []
+        if self._pending_front is not None:  # its twin never came
+            out += self._on_flash_record(self._pending_front, now)
+            self._pending_front = None
+        if self.back_flashes.records == 0:
+            return out + self._on_flash_record(rec, now)
+        self._pending_front = rec
+        return out
+
+    def _on_back_record(self, rec: FlashRecord, now: int | None) -> list[can.Message]:
+        front, self._pending_front = self._pending_front, None
+        if front is not None and front.frame_time_ns == rec.frame_time_ns:
+            return self._on_flash_record(
+                FlashRecord(front.counter, front.frame_time_ns, front.exposure_ns,
+                            front.flashes + rec.flashes), now)
+        out = self._on_flash_record(front, now) if front is not None else []
+        return out + self._on_flash_record(rec, now)
+
     def _on_flash_record(self, rec: FlashRecord, now: int | None) -> list[can.Message]:
         ff = self.firefly
         if ff is None or now is None:
@@ -643,7 +669,10 @@ class FlightSoftware:
             return out + (self._ranging(st, now) if st is not None else [])
         if rx.name in ("SUN_FlashFrame", "SUN_Flash"):
             flash = self.flashes.on_rx(rx, now)
-            return self._on_flash_record(flash, now) if flash is not None else out
+            return self._on_front_record(flash, now) if flash is not None else out
+        if rx.name in ("SUN_BackFlashFrame", "SUN_BackFlash"):
+            flash = self.back_flashes.on_rx(rx, now)
+            return self._on_back_record(flash, now) if flash is not None else out
         if self.firefly is not None and now is not None:
             wake = self.firefly.next_wakeup_ns()
             if wake is not None and now >= wake:

@@ -175,7 +175,8 @@ class FlashRecord:
 
 class FlashRecordDriver:
     """Assembles flash records: SUN_FlashFrame, then FlashCount × SUN_Flash with its Counter
-    and FlashIndex 0 … FlashCount − 1 (ICD "Multi-frame records").
+    and FlashIndex 0 … FlashCount − 1 (ICD "Multi-frame records"); with ``face`` 1 the
+    back head's, SUN_BackFlashFrame and SUN_BackFlash, its flashes tagged face 1.
 
     A record missing a part is dropped and counted in ``dropped``: a new header before the
     last one's flashes are all in, a flash with another Counter or out of order, or a
@@ -183,7 +184,10 @@ class FlashRecordDriver:
     time of the last beacon.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, face: int = 0) -> None:
+        self.face = face
+        self.head_name, self.flash_name = (("SUN_FlashFrame", "SUN_Flash") if face == 0
+                                           else ("SUN_BackFlashFrame", "SUN_BackFlash"))
         self._head: tuple[int, int, int, int] | None = None  # counter, count, t_ns, exp_ns
         self._flashes: list[Flash] = []
         self._orphan: int | None = None  # Counter of flashes whose header never came
@@ -210,7 +214,7 @@ class FlashRecordDriver:
         """Feed an accepted frame; returns a record when one completes. Before the first
         beacon no record can be timed: headers are then dropped (and counted)."""
         s = rx.signals
-        if rx.name == "SUN_FlashFrame":
+        if rx.name == self.head_name:
             if self._head is not None:
                 self._drop()
             self._orphan = None
@@ -221,7 +225,7 @@ class FlashRecordDriver:
             self._head = (int(s["Counter"]), int(s["FlashCount"]), t_us * 1000,
                           int(s["Exposure_us"]) * 1000)
             return self._complete() if self._head[1] == 0 else None
-        if rx.name != "SUN_Flash":
+        if rx.name != self.flash_name:
             return None
         if self._head is None:
             if int(s["Counter"]) != self._orphan:  # a header lost: count its record once
@@ -234,7 +238,7 @@ class FlashRecordDriver:
             self._orphan = int(s["Counter"])
             return None
         self._flashes.append(Flash(float(s["Alpha_deg"]), float(s["Beta_deg"]),
-                                   float(s["Irradiance_dBWm2"])))
+                                   float(s["Irradiance_dBWm2"]), self.face))
         return self._complete() if len(self._flashes) == count else None
 
 

@@ -288,11 +288,13 @@ def on_intervals(symbols: Sequence[int], t0_ns: int, symbol_ns: int) -> list[tup
 @dataclass(frozen=True, slots=True)
 class Flash:
     """One detected flash as SUN_Flash gives it: bearing (ICD sensor frame) and calibrated
-    irradiance in dBW/m²."""
+    irradiance in dBW/m²; ``face`` 1 for a sensor's back head (SUN_BackFlash: bearing in
+    that head's frame), whose flashes form tracks of their own."""
 
     alpha_deg: float
     beta_deg: float
     irradiance_dbw_m2: float
+    face: int = 0
 
     @property
     def irradiance_w_m2(self) -> float:
@@ -305,7 +307,8 @@ class Received:
     """A decoded message and what the light told of its sender (receiver's clock, ns).
 
     ``end_ns`` is the end of its last symbol; ``symbol_ns`` the sender's symbol period
-    measured in the receiver's clock; ``irradiance_w_m2`` the track's full-exposure level.
+    measured in the receiver's clock; ``irradiance_w_m2`` the track's full-exposure level;
+    ``face`` the head that saw it (0 front, 1 back: α, β are in that head's frame).
     """
 
     msg: Message
@@ -316,6 +319,7 @@ class Received:
     beta_deg: float
     irradiance_w_m2: float
     track: int
+    face: int = 0
 
 
 @dataclass
@@ -344,9 +348,11 @@ class _State(enum.Enum):
 class _Track:
     """One transmitter, known by its bearing."""
 
-    def __init__(self, ident: int, alpha: float, beta: float, dec: FlashDecoder) -> None:
+    def __init__(self, ident: int, alpha: float, beta: float, dec: FlashDecoder,
+                 face: int = 0) -> None:
         self.ident = ident
         self.alpha, self.beta = alpha, beta
+        self.face = face
         self.dec = dec
         self.state = _State.IDLE
         self.lit: dict[int, float] = {}
@@ -563,7 +569,7 @@ class _Track:
         k_start = self.k_sync_end - len(SYNC) - len(PREAMBLE)
         return Received(msg, round(self.t0 + self.a + self.b * k_start),
                         round(self.t0 + self.a + self.b * k_end), self.b, self.alpha,
-                        self.beta, self.level_w_m2, self.ident)
+                        self.beta, self.level_w_m2, self.ident, self.face)
 
 
 class FlashDecoder:
@@ -629,13 +635,13 @@ class FlashDecoder:
         for f in sorted(flashes, key=lambda f: -f.irradiance_dbw_m2):
             best, best_d = None, self.gate_deg
             for t in self.tracks:
-                if t.ident in taken:
+                if t.ident in taken or t.face != f.face:
                     continue
                 d = max(abs(t.alpha - f.alpha_deg), abs(t.beta - f.beta_deg))
                 if d <= best_d:
                     best, best_d = t, d
             if best is None:
-                best = _Track(self._next_track, f.alpha_deg, f.beta_deg, self)
+                best = _Track(self._next_track, f.alpha_deg, f.beta_deg, self, f.face)
                 self._next_track += 1
                 self.tracks.append(best)
             taken.add(best.ident)
@@ -835,6 +841,7 @@ class Neighbour:
     last_seen_ns: int
     range_m: float | None
     drift_ppm: float
+    face: int = 0  # the head that saw it last (α, β are in that head's frame)
 
 
 @dataclass
@@ -979,7 +986,7 @@ class Firefly:
             rng = math.sqrt(cfg.led_intensity_w_sr / r.irradiance_w_m2)
         self._neighbours[m.src] = Neighbour(
             m.src, r.alpha_deg, r.beta_deg, r.irradiance_w_m2, r.end_ns, rng,
-            (r.symbol_ns / cfg.symbol_ns - 1.0) * 1e6)
+            (r.symbol_ns / cfg.symbol_ns - 1.0) * 1e6, r.face)
         if m.dst not in (me, BROADCAST):
             return
         self._inbox.append(r)

@@ -84,6 +84,8 @@ def _load_dbc(path: str) -> cantools.database.can.Database:
 
 
 SUN_FLASH_ID = 0x243  # SUN_Flash
+SUN_BACK_FLASH_ID = 0x245  # SUN_BackFlash
+_FLASH_IDS = (SUN_FLASH_ID, SUN_BACK_FLASH_ID)  # keyed by (Counter, FlashIndex)
 
 
 class Codec:
@@ -133,15 +135,15 @@ class Codec:
             if data[0] != frame_crc(m.frame_id, data):
                 self.e2e_errors += 1
                 return Rx(RxStatus.BAD_CRC, m.name)
-            # The Counter, or for SUN_Flash the pair (Counter, FlashIndex): the flashes of
-            # one record share their header's Counter (ICD, receiver rule 2).
-            counter = data[1] if m.frame_id == SUN_FLASH_ID else data[1] & 0xF
+            # The Counter, or for SUN_Flash (SUN_BackFlash) the pair (Counter, FlashIndex):
+            # the flashes of one record share their header's Counter (ICD, receiver rule 2).
+            counter = data[1] if m.frame_id in _FLASH_IDS else data[1] & 0xF
             last = self._rx_counter.get(m.frame_id)
             if last is not None:
                 if counter == last:
                     self.e2e_errors += 1
                     return Rx(RxStatus.REPEAT, m.name)
-                if m.frame_id != SUN_FLASH_ID and (counter - last) % 16 > 1:
+                if m.frame_id not in _FLASH_IDS and (counter - last) % 16 > 1:
                     self.lost_frames += 1
                     lost = True
             self._rx_counter[m.frame_id] = counter

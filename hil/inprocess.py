@@ -34,7 +34,7 @@ from devices.node import DeviceNode, Out
 from devices.process import make_device
 from devices.sunsensor import SunSensorDevice
 from envsim.messages import Truth
-from envsim.messages_optical import FlashSensorConfig, LedEmission
+from envsim.messages_optical import BackFlashImage, FlashSensorConfig, LedEmission
 from envsim.world import World, WorldConfig
 from flightsw.app import Config as FswConfig
 from flightsw.app import FlightSoftware
@@ -190,8 +190,9 @@ class InProcessBench:
                 for cfg in sun.take_effects():
                     w.set_flash_config(i, FlashSensorConfig(*cfg))
                 if t > 0:  # the frame that ended: its LED commands are all in
-                    for flash in w.sense_flashes(i, t - self.frame_ns, t):
-                        bus.schedule("sunsensor", sun.on_flash_image(flash, t), t)
+                    for flash in w.sense_flash_heads(i, t - self.frame_ns, t):
+                        face = int(isinstance(flash, BackFlashImage))
+                        bus.schedule("sunsensor", sun.on_flash_image(flash, t, face), t)
                 img, st = w.sense_sunsensor(i)
                 sun_truths[i] = st
                 bus.schedule("sunsensor", sun.on_image(t, img.image(), img.roi_x0, img.roi_y0,

@@ -317,9 +317,11 @@ def _signal(pid: int, sig: int) -> None:
         os.kill(pid, sig)
 
 
-def in_view_counts(pos_m: Any, e3: Any, half_angle_deg: float, range_m: float) -> Any:
+def in_view_counts(pos_m: Any, e3: Any, half_angle_deg: float, range_m: float,
+                   back: Any = None) -> Any:
     """How many other sails each sail has inside its flash receiver's field: within
-    ``half_angle_deg`` of its body +e3 (the sun sensor's axis) and closer than ``range_m``.
+    ``half_angle_deg`` of its body +e3 (the sun sensor's axis), or of −e3 too where
+    ``back`` (N,) says the sensor has a back head, and closer than ``range_m``.
     ``pos_m`` (N, 3) and ``e3`` (N, 3, unit) inertial; returns (N,) integers."""
     import numpy as np
 
@@ -327,6 +329,8 @@ def in_view_counts(pos_m: Any, e3: Any, half_angle_deg: float, range_m: float) -
     dist = np.linalg.norm(rel, axis=-1)
     np.fill_diagonal(dist, np.inf)
     cos = np.einsum("ijk,ik->ij", rel, e3) / np.where(np.isfinite(dist), dist, 1.0)
+    if back is not None:
+        cos = np.where(np.asarray(back, dtype=bool)[:, None], np.abs(cos), cos)
     seen = (dist < range_m) & (cos >= math.cos(math.radians(half_angle_deg)))
     return seen.sum(axis=1)
 
@@ -341,10 +345,11 @@ class SwarmMetrics:
                "group_in_view_n")
 
     def __init__(self, sail_names: list[str], swarm: dict[str, Any],
-                 ball: tuple[str, float] | None) -> None:
+                 ball: tuple[str, float] | None, back: list[bool] | None = None) -> None:
         from hil.groups import CollisionCounter
 
         self.names = list(sail_names)
+        self.back = back  # which sails' sun sensors have a back head (in view both ways)
         self.cfg = dict(swarm)
         self.ball = ball
         self.collisions = CollisionCounter(len(self.names), float(swarm["collision_m"]))
@@ -381,7 +386,7 @@ class SwarmMetrics:
             near = int(np.argmin(np.linalg.norm(pos - bp, axis=-1)))
             self.ball_collisions.update(np.array([bp, pos[near]]))
         view = in_view_counts(pos, e3, float(self.cfg["view_half_angle_deg"]),
-                              float(self.cfg["view_range_m"]))
+                              float(self.cfg["view_range_m"]), self.back)
         self.times_ns.append(int(t.sim_time_ns))
         self.share.append(float(m.largest_share))
         self.groups.append(int(m.n_groups))
@@ -438,7 +443,8 @@ def swarm_metrics_for(sc: Scenario) -> SwarmMetrics | None:
     if on != "on" or len(sails) < 2:
         return None
     return SwarmMetrics(sails, sw, (balls[0]["name"], float(balls[0]["radius_m"]))
-                        if balls else None)
+                        if balls else None,
+                        [bool(s["sunsensor"]["back_flash"]) for s in sc.sails])
 
 
 @dataclass

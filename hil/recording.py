@@ -29,7 +29,7 @@ Topics (one MCAP channel each; the zenoh key without its ``ants/<run>`` prefix):
     /liveliness                ants.Liveliness     process and bus-node tokens coming and going
     /sense/<sail>/<device>     the header of each sensor readout (only with ``images``),
     /sense/<sail>/<device>/image   foxglove.CompressedImage: the pixels as a 16-bit PNG,
-    /sense/<sail>/sunsensor/flash  ants.FlashImage (+ /flash/raw) …
+    /sense/<sail>/sunsensor/flash  ants.FlashImage (+ /flash/raw) …; …/backflash the back head
     /events                    ants.RunEvent       (offline only: events.jsonl)
 
 Encodings. Decoded structures are JSON messages with a ``jsonschema`` schema named
@@ -287,6 +287,7 @@ def _kinds() -> tuple[dict[int, _Kind], dict[str, _Kind]]:
               _Kind(w.SunSensorImage, image=True), _Kind(w.StereoImage, image=True),
               _Kind(w.StereoRigState), _Kind(w.LedEmission), _Kind(w.FlashSensorConfig),
               _Kind(w.FlashImage, suffix="flash", blob=True),
+              _Kind(w.BackFlashImage, suffix="backflash", blob=True),
               _Kind(w.ShutterPattern, blob=True), _Kind(w.ShutterFrames, blob=True),
               _Kind(w.ShutterSamples, blob=True), _Kind(w.ShutterBits, blob=True),
               _Kind(w.Truth), _Kind(w.WorldStatus)):

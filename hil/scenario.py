@@ -144,8 +144,8 @@ SWARM_SCHEMA: dict[str, Any] = {
     "collision_m": _f(FLOAT, 15.0, 0.0, 1e6, lo_open=True,
                       unit="m between sail centres that counts as a collision"),
     "view_half_angle_deg": _f(FLOAT, 60.0, 0.0, 180.0, lo_open=True,
-                              unit="deg, the flash receiver's field about the body's +e3, "
-                                   "for the in-view metric"),
+                              unit="deg, the flash receiver's field about the body's +e3 "
+                                   "(and −e3 with a back head), for the in-view metric"),
     "view_range_m": _f(FLOAT, 8000.0, 0.0, 1e9, lo_open=True,
                        unit="m, farthest neighbour counted in view"),
 }
@@ -155,6 +155,8 @@ SUNSENSOR_SCHEMA: dict[str, Any] = {
     "latency_ms": _f(FLOAT, 10.0, 0.0, 900.0, unit="ms, exposure to CAN frame"),
     "roi_px": _f(int, 32, 8, 256, unit="px"),
     "exposure_s": _f(FLOAT, None, 0.0, 1.0, lo_open=True, unit="s"),
+    # a second, flash-only CCD head on the back face (−e3): the firefly link all round
+    "back_flash": Field(bool, False),
 }
 ACTUATOR_SCHEMA: dict[str, Any] = {
     "max_step_deg": _f(FLOAT, 5.0, 0.0, 45.0, lo_open=True, unit="deg"),

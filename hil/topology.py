@@ -48,7 +48,8 @@ def world_config(sc: Scenario, run: str, endpoint: str) -> dict[str, Any]:
         "sails": [
             {"name": s["name"], "r_au": s["r_au"], "phase_deg": s["phase_deg"],
              "theta_deg": s["theta_deg"], "reflectivity": s["reflectivity"],
-             "devices": list(s["devices"]), "sunsensor": {}}
+             "devices": list(s["devices"]), "sunsensor": {},
+             "back_flash": bool(s["sunsensor"]["back_flash"])}
             for s in sc.sails
         ],
         "balls": [{"name": b["name"], "r_au": b["r_au"], "phase_deg": b["phase_deg"],

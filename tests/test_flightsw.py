@@ -15,7 +15,7 @@ import pytest
 
 from devices.icd import dbc_path, encode_with_crc, load_database
 from flightsw import ConfigError
-from flightsw.agent import pack_axis, unpack_axis
+from flightsw.agent import SunFix, pack_axis, sun_body_from_fix, unpack_axis
 from flightsw.app import Config, FlightSoftware
 from flightsw.behaviours import Layer, Mode, Turn
 from flightsw.drivers import FlashRecord, FlashRecordDriver
@@ -310,13 +310,16 @@ LIT_DBW = -68.0  # a whole exposure of another sail's LEDs at a few km
 
 
 def flash_record(sail: Sail, frame_start_ns: int, flashes: list[tuple[float, float, float]],
-                 exposure_us: int = EXPOSURE_US) -> list[can.Message]:
-    """SUN_FlashFrame + one SUN_Flash per (α, β, dBW/m²), FrameTime at mid-exposure."""
+                 exposure_us: int = EXPOSURE_US, back: bool = False) -> list[can.Message]:
+    """SUN_FlashFrame + one SUN_Flash per (α, β, dBW/m²), FrameTime at mid-exposure (the
+    back head's SUN_BackFlashFrame + SUN_BackFlash with ``back``)."""
+    head_name, flash_name = (("SUN_BackFlashFrame", "SUN_BackFlash") if back
+                             else ("SUN_FlashFrame", "SUN_Flash"))
     mid_us = (frame_start_ns // 1000 + exposure_us // 2) % 2**32
-    head = sail.frame("SUN_FlashFrame", FlashCount=len(flashes), FrameTime_us=mid_us,
+    head = sail.frame(head_name, FlashCount=len(flashes), FrameTime_us=mid_us,
                       Exposure_us=exposure_us)
-    c = sail.counter["SUN_FlashFrame"]
-    return [head] + [sail.frame("SUN_Flash", counter=c, FlashIndex=i, Alpha_deg=a, Beta_deg=b,
+    c = sail.counter[head_name]
+    return [head] + [sail.frame(flash_name, counter=c, FlashIndex=i, Alpha_deg=a, Beta_deg=b,
                                 Irradiance_dBWm2=e) for i, (a, b, e) in enumerate(flashes)]
 
 
@@ -626,3 +629,37 @@ def test_a_hello_with_an_axis_corrects_the_contacts_led_range() -> None:
                                             strict=True)))
     assert 0.2 < cos_psi < 0.95
     assert tr.range_m == pytest.approx(raw * math.sqrt(cos_psi), rel=1e-3)
+
+
+def test_a_hello_seen_by_the_back_head_is_one_frame_with_the_front_and_flips_the_bearing(
+        ) -> None:
+    """Front and back records of one exposure are fed to the decoder as one frame: a
+    message flashed behind the sail (back head α = 20°) decodes once, from face 1, and
+    the agent's contact lies on the back side (body z < 0, x mirrored)."""
+    fsw, sail = make_agent(), Sail()
+    t0 = 700 * NS
+    msg = Message(2, BROADCAST, MsgType.DATA, b"\x02", seq=1)
+    start = t0 + 5 * NS + 50_000_000
+    ivs = [(start + k * 300_000_000, start + (k + 1) * 300_000_000)
+           for k, b in enumerate(encode_symbols(msg)) if b]
+    for sec in range(0, 35):
+        t_ns = t0 + sec * NS
+        feed(fsw, sail.beacon(t_ns))
+        for k in range(10):
+            s = t_ns - NS + k * FRAME_NS
+            e = s + EXPOSURE_US * 1000
+            lit = lit_share(ivs, s, e)
+            back = [(20.0, 0.0, LIT_DBW + 10 * math.log10(lit))] if lit > 0.02 else []
+            feed(fsw, flash_record(sail, s, []))
+            feed(fsw, flash_record(sail, s, back, back=True))
+        feed(fsw, [sail.heartbeat("ACT_Heartbeat", 3)])
+        feed(fsw, sail.sun(20.0, t_us=(t0 // 1000 + sec * 1_000_000)))
+    assert fsw.firefly is not None and fsw.agent is not None
+    assert fsw.flashes.records == fsw.back_flashes.records == 350
+    assert fsw.firefly.decoder.counters.frames == 350  # one decoder frame per exposure
+    assert [r.msg for _, r in fsw.link_rx] == [msg] and fsw.link_rx[0][1].face == 1
+    assert fsw.firefly.neighbours()[2].face == 1
+    contact = fsw.agent.tracks[2]  # (the agent has not turned since: the frame is its)
+    b = sun_body_from_fix(SunFix(20.0, 0.0))
+    assert contact.bearing_s == pytest.approx(
+        fsw.agent._frame.to_s((-b[0], b[1], -b[2])), abs=1e-6)

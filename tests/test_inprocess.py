@@ -117,3 +117,33 @@ def test_command_line_runs_a_scenario_and_refuses_a_bad_one(
     assert out["link"]["sail0"]["decoded"] == 0  # no firefly link on this scenario
     assert main([SCENARIO, "--set", "run.duration_s=-1"]) == 2
     assert "run.duration_s: got -1" in capsys.readouterr().err
+
+
+def test_the_back_head_sees_a_beacon_behind_the_sail() -> None:
+    """The leader 1 km behind the follower (edge-on, its sensor looking ahead along t̂):
+    the front head sees nothing; with ``back_flash`` the back head (x = −e1, y = e2,
+    z = −e3) sees the beacon on its axis at 4 W/sr over 1 km, on SUN_BackFlash…; without
+    it there is no back record at all."""
+    over = ["run.duration_s=4", "sail.1.phase_deg=-3.8300e-7"]
+    codec = Codec(dbc_path())
+    for back in (True, False):
+        b = InProcessBench(load("scenarios/optical-link.toml",
+                                [*over, f"sail.0.sunsensor.back_flash={str(back).lower()}"]))
+        b.run()
+        log = next(bus for bus in b.buses if bus.name == "follower").log
+        front = [codec.decode(m) for m in log if m.arbitration_id == 0x242]
+        assert len(front) >= 30 and all(h.signals["FlashCount"] == 0 for h in front)
+        heads = [codec.decode(m) for m in log if m.arbitration_id == 0x244]
+        flashes = [codec.decode(m) for m in log if m.arbitration_id == 0x245]
+        if not back:
+            assert not heads and not flashes
+            continue
+        assert len(heads) == len(front) and all(h.ok and h.signals["FlashCount"] == 1
+                                                for h in heads)
+        assert all(f.ok for f in flashes) and len(flashes) == len(heads)
+        for f in flashes:
+            assert f.signals["Irradiance_dBWm2"] == pytest.approx(10 * math.log10(4e-6),
+                                                                  abs=0.1)
+            assert abs(f.signals["Alpha_deg"]) < 0.1 and abs(f.signals["Beta_deg"]) < 0.1
+        fsw = b.fsw[0]
+        assert fsw.back_flashes.records == len(heads) and fsw.back_flashes.dropped == 0

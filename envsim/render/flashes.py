@@ -1316,10 +1316,12 @@ def render_seen_flashes(
     return render_flash_frame(dirs, fluence, background, rng)
 
 
-def flash_image_message(readout: FlashReadout, sim_time_ns: int) -> FlashImage:
+def flash_image_message(readout: FlashReadout, sim_time_ns: int,
+                        cls: type[FlashImage] = FlashImage) -> FlashImage:
     """The readout as the zenoh message to the sun-sensor device (exposure start
-    ``sim_time_ns``)."""
-    return FlashImage.from_arrays(
+    ``sim_time_ns``); ``cls`` :class:`~envsim.messages_optical.BackFlashImage` for the
+    sensor's back head."""
+    return cls.from_arrays(
         sim_time_ns, round(readout.exposure_s * 1e9), readout.threshold_sigma,
         readout.cutouts, readout.cutout_x0, readout.cutout_y0, readout.dropped,
         (readout.guard_x_px, readout.guard_y_px, readout.guard_r_px),
