@@ -120,7 +120,9 @@ AGENT_SCHEMA: dict[str, Any] = {
     "explore_dwell_s": _f(FLOAT, 600.0, 1.0, 1e6, unit="s, a tack kept with nothing in view"),
     # with nothing in view: a random tack (the paper's), or coast and scan the field round
     "explore": _choice("tack", "scan"),
-    "track_timeout_s": _f(FLOAT, 900.0, 1.0, 1e6,
+    # ≥ 3 hello periods; longer keeps stale predictions of sails gone out of view (the
+    # study, ranges per 60 s hello, front field: mean share 0.93 with 200 s, 0.45 with 900)
+    "track_timeout_s": _f(FLOAT, 200.0, 1.0, 1e6,
                           unit="s of sail time a contact is kept without a new range (a "
                                "neighbour is re-measured once per message heard from it)"),
     "replan_s": _f(FLOAT, 10.0, 1.0, 1e5, unit="s between the knn rule's choices"),
