@@ -30,6 +30,7 @@ import json
 import math
 import subprocess
 import sys
+import tomllib
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -163,12 +164,15 @@ def test_rear_ranges_its_neighbours_by_their_light(run_dir: Path) -> None:
     frame = tele[int(times[np.searchsorted(times, round(t * 1e9)) - 1])]
     true_m = float(np.linalg.norm(np.subtract(_vec(frame[near], "x_m", "y_m", "z_m"),
                                               _vec(frame["sail0"], "x_m", "y_m", "z_m"))))
-    # √(I/E) takes the sender's on-axis intensity: off its LEDs' axis (and off the sensor's)
-    # the light is weaker and the range long. Measured: 1113 m for 1044 m (+6.6 %) at 17°.
+    # √(I/E) takes the sender's on-axis intensity, the agent divides out the cos ψ its
+    # hello's LED axis gives (ψ off that axis); the filtered range after one measurement.
     assert s["NearestRange_m"] == pytest.approx(true_m, rel=0.10)
     assert any(s["Layer"] == 8 for _, s in tracked)  # attract won with sails in view
-    # front sees nobody ahead of it: it never tracks anyone
-    assert all(s["Tracks"] == 0 for _, _, s in _frames(run_dir, "sail2", {0x412}))
+    # front sees nobody ahead of it: it tracks someone only with a back head (behind it)
+    run_sails = tomllib.loads((run_dir / "scenario.toml").read_text())["sail"]
+    back = bool(run_sails[2].get("sunsensor", {}).get("back_flash", False))
+    front = [s["Tracks"] for _, _, s in _frames(run_dir, "sail2", {0x412})]
+    assert (max(front) >= 1) if back else (max(front) == 0)
 
 
 def test_safe_only_after_a_device_is_lost(run_dir: Path) -> None:
@@ -191,6 +195,8 @@ def test_group_metrics_equal_hil_groups_from_telemetry(run_dir: Path) -> None:
     shares, times = [], []
     min_nn = math.inf
     cos_fov = math.cos(math.radians(60.0))
+    run_sails = tomllib.loads((run_dir / "scenario.toml").read_text())["sail"]
+    back = [bool(s.get("sunsensor", {}).get("back_flash", False)) for s in run_sails]
     for t, bodies in tele.items():
         assert all(bodies["ball"][c] == "" for c in cols)  # swarm figures: sails only
         pos = np.array([_vec(bodies[s], "x_m", "y_m", "z_m") for s in SAILS])
@@ -208,7 +214,8 @@ def test_group_metrics_equal_hil_groups_from_telemetry(run_dir: Path) -> None:
         assert got == pytest.approx(want, rel=1e-12, abs=1e-9), t
         for s in SAILS[1:]:
             assert {c: bodies[s][c] for c in cols[:-1]} == {c: row[c] for c in cols[:-1]}
-        # in view: other sails within 60° of the body's +e3, written here from the normal
+        # in view: other sails within 60° of the body's +e3 (or −e3 too, with a back head),
+        # written here from the normal
         for i, s in enumerate(SAILS):
             p = pos[i]
             r_hat = p / np.linalg.norm(p)
@@ -219,8 +226,9 @@ def test_group_metrics_equal_hil_groups_from_telemetry(run_dir: Path) -> None:
             seen = 0
             for j in range(len(SAILS)):
                 d = pos[j] - p
+                along = abs(d @ e3) if back[i] else d @ e3
                 if j != i and np.linalg.norm(d) < 8000.0 \
-                        and d @ e3 >= cos_fov * np.linalg.norm(d):
+                        and along >= cos_fov * np.linalg.norm(d):
                     seen += 1
             assert int(bodies[s]["group_in_view_n"]) == seen, (t, s)
         shares.append(float(m.largest_share))
@@ -236,6 +244,8 @@ def test_group_metrics_equal_hil_groups_from_telemetry(run_dir: Path) -> None:
     assert g["min_nn_m"] == pytest.approx(min_nn, rel=1e-12)
     assert g["collisions"] == counter.events == 0 and g["ball_collisions"] == 0
     assert g["aggregate_s"] == (None if t_agg is None else (t_agg - times[0]) / 1e9)
-    # at boot: rear sees two, mid one, front none of the other two (the ±60° field ahead)
+    # at boot: rear sees two, mid one, front none of the other two (the ±60° field ahead);
+    # with back heads each sees both others (the field behind as well)
     first = tele[times[0]]
-    assert [int(first[s]["group_in_view_n"]) for s in SAILS] == [2, 1, 0]
+    assert [int(first[s]["group_in_view_n"]) for s in SAILS] == (
+        [2, 2, 2] if all(back) else [2, 1, 0])
