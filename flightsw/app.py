@@ -31,8 +31,12 @@ firefly link as a contact (bearing from the flash's α, β; range √(I/E) from 
 irradiance; one measurement per message heard) and device health (a lost sun sensor or
 actuator: SAFE). Its turning goes out as ACT_TurnCmd with the agent's step, and FSW_Agent
 (state, winning layer, configuration, target, nearest contact) follows FSW_Estimates,
-whose Behaviour carries the same layer. The sensor's ±60° field is all the agent sees:
-nothing here widens it.
+whose Behaviour carries the same layer. An agent's hello carries its id and its LED axis
+(:func:`flightsw.agent.pack_axis`, stamped as the transmission starts, the agent holding
+still until it ends), and a neighbour's hello gives its contact that axis, so that the
+agent takes the off-axis cos ψ out of the range. The sensor's ±60° field is all the agent
+sees, unless the sensor has a back head (SUN_BackFlash…): its records are joined with the
+front head's of the same exposure, and its bearings turned into the body frame.
 
 :func:`main` is the thin process around it: ``python -m flightsw --config FILE`` (or flags),
 opening its bus with ``can.Bus(interface=…, channel=…, **kwargs)``.
