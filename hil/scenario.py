@@ -126,6 +126,8 @@ AGENT_SCHEMA: dict[str, Any] = {
                           unit="s of sail time a contact is kept without a new range (a "
                                "neighbour is re-measured once per message heard from it)"),
     "replan_s": _f(FLOAT, 10.0, 1.0, 1e5, unit="s between the knn rule's choices"),
+    "v_max_m_s": _f(FLOAT, 0.3, 0.0, 10.0, lo_open=True,
+                    unit="m/s, the knn rule's fastest closing speed on a neighbour"),
     "led_range_sigma_1km": _f(FLOAT, 0.0025, 0.0, 10.0, lo_open=True,
                               unit="relative σ of an LED range at 1 km (grows as r^1.5)"),
     "led_beam_exponent": _f(FLOAT, 1.0, 0.0, 100.0,
