@@ -15,8 +15,9 @@ second, what its devices would give it, computed from truth with the devices' no
   the measured chain's figures (``python -m hil.optical_check range``): detection
   probability 1.0 to 5 km, 0.92 at 8 km, 0.47 at 10 km, 0.02 at 12 km; range noise 0.25 %
   at 1 km growing as (r / 1 km)^1.5 (0.6 % at 2 km, 2.6 % at 5 km, 8 % at 10 km); bearing
-  noise 0.002° × the same growth. Sails are taken to see all round (flash sensors on both
-  faces), which the bench's single sensor does not yet have;
+  noise 0.002° × the same growth. Sails are taken to see all round (by default; on the
+  bench: a sun sensor with its back head, ``[sail.sunsensor] back_flash``), a range to
+  every neighbour every second and true LED ranges: the bench's limits are switches;
 * the ball, ranged by the stereo rig while within ``ball_track_m``: δZ = Z²/(f·B)·δd with
   f = 1663 px, B = 1 m, δd = 0.1 px.
 
