@@ -50,6 +50,7 @@ TURN_NAMES = ("NONE", "CC", "CW", "UP", "DOWN")
 ID_FSW_ESTIMATES = 0x410
 ID_LED_CMD = 0x0D0
 ID_SUN_FLASH = 0x243
+ID_SUN_BACK_FLASH = 0x245  # the sun sensor's back head, where it has one
 ID_STR_ANGLES = 0x262
 ID_STR_BOARD = 0x0E1
 EMCY_IDS = range(0x042, 0x048)
@@ -422,8 +423,9 @@ def ranges(rd: RunData) -> dict[str, dict[str, list[tuple[float, float, float]]]
 
     ``stereo``: h = B / (tan a + tan b) from converged STR_Angles, B the board length (its
     STR_BoardCmd, else the scenario), truth the distance to the nearest ball;
-    ``flash``: r = sqrt(I / E) from SUN_Flash, I the emitter's face (four LEDs at their
-    commanded percent, seen on axis), truth the distance to the nearest other sail.
+    ``flash``: r = sqrt(I / E) from SUN_Flash (and SUN_BackFlash), I the emitter's face
+    (four LEDs at their commanded percent, seen on axis), truth the distance to the nearest
+    other sail.
     """
     decode = _decoder()
     out: dict[str, dict[str, list[tuple[float, float, float]]]] = {}
@@ -442,7 +444,8 @@ def ranges(rd: RunData) -> dict[str, dict[str, list[tuple[float, float, float]]]
             continue
         board_m = float(rd.sail(sail).get("stereo", {}).get("board_length_m", 1.0))
         for f in frames:
-            if f.is_error or f.arbitration_id not in (ID_STR_ANGLES, ID_STR_BOARD, ID_SUN_FLASH):
+            if f.is_error or f.arbitration_id not in (ID_STR_ANGLES, ID_STR_BOARD, ID_SUN_FLASH,
+                                                      ID_SUN_BACK_FLASH):
                 continue
             d = decode(f.arbitration_id, f.data)
             if d is None:
@@ -459,7 +462,7 @@ def ranges(rd: RunData) -> dict[str, dict[str, list[tuple[float, float, float]]]
                     truth = min(float(np.linalg.norm(b - here)) for b in balls)
                     out.setdefault(sail, {}).setdefault("stereo", []).append(
                         (f.t_ns / NS_PER_S, board_m / den, truth))
-            elif f.arbitration_id == ID_SUN_FLASH:
+            elif f.arbitration_id in (ID_SUN_FLASH, ID_SUN_BACK_FLASH):
                 others = [(float(np.linalg.norm(_truth_at(rd.bodies[o], f.t_ns) - here)), o)
                           for o in emit_i if o != sail and o in rd.bodies]
                 if not others:
