@@ -270,7 +270,10 @@ class FlightSoftware:
                 report_latency_ns=round(config.firefly_latency_ms * 1e6),
                 seed=config.firefly_seed * 1000 + config.firefly_node_id,
                 led_intensity_w_sr=config.firefly_led_w_sr, led_sequences=True,
-                lead_symbols=1, contend_at_boot=True),
+                lead_symbols=1, contend_at_boot=True,
+                # this sail's own turnings move every sender's bearing by a step, two
+                # across the dark of a message's longest run of 0s
+                gate_deg=0.6 + 2.0 * config.step_deg),
                 responder=self._answer,
                 stamp=self._stamp if self.agent is not None else None)
         # A neighbour's LED axis from its last hello: id → (its end, sail ns; the axis).

@@ -384,8 +384,10 @@ class _Track:
         """The track is lit in frame j."""
         self.lit[j] = irr
         self.levels.append(irr)
-        self.alpha += 0.25 * (alpha - self.alpha)
-        self.beta += 0.25 * (beta - self.beta)
+        # Mostly the latest bearing (its noise is ~0.002°): a receiver that turns while a
+        # message comes moves it by whole steps, and a slow average would lag out of gate.
+        self.alpha += 0.75 * (alpha - self.alpha)
+        self.beta += 0.75 * (beta - self.beta)
         self.last_lit_j = j
         self.last_lit_end_ns = self.dec.fe(j)
         if self.state is _State.IDLE:

@@ -407,3 +407,24 @@ def test_stamp_brings_a_message_up_to_date_as_it_starts() -> None:
     assert not a.transmitting
     assert [r.msg.payload for r in b.received()] == [b"new"]
     assert a.sent[-1].msg.payload == b"new" and a.log[-1].msg.payload == b"new"
+
+
+def test_a_receiver_turning_1_degree_a_second_keeps_its_track_with_a_wide_enough_gate(
+        ) -> None:
+    """The receiver turns one 1° step every second while the message comes (random
+    phases): each turning moves the sender's bearing by 1°, two across a message's longest
+    dark run. The old gate of 0.6° splits the track and loses the message; the gate the
+    flight software uses, 0.6° + 2 × its step, keeps every one."""
+    rng = random.Random(4)
+    kept = {0.6: 0, 2.6: 0}
+    for _ in range(20):
+        t0 = 1e9 + rng.random() * 2e9
+        recs = frames([(sent_at(MSG, t0, 20.0), 10.0, -5.0)], rng.randrange(10**12), -30.0,
+                      t0 + 120 * T * 1.01 + 3e9)
+        assert decode_all(recs, FlashDecoder(T)) == [MSG]  # standing still: decoded
+        ph = rng.random()
+        turned = [(ft, ex, [Flash(f.alpha_deg + float(int(ft / NS + ph)), f.beta_deg,
+                                  f.irradiance_dbw_m2) for f in fl]) for ft, ex, fl in recs]
+        for gate in kept:
+            kept[gate] += decode_all(turned, FlashDecoder(T, gate_deg=gate)) == [MSG]
+    assert kept == {0.6: 0, 2.6: 20}
