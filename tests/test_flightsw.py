@@ -333,6 +333,12 @@ def lit_share(intervals: list[tuple[int, int]], s: int, e: int) -> float:
     return sum(max(0, min(e, b) - max(s, a)) for a, b in intervals) / (e - s)
 
 
+def lit_intervals(symbols: Sequence[int], start_ns: int) -> list[tuple[int, int]]:
+    """The lit intervals of an on-off symbol stream of 0.3 s symbols from ``start_ns``."""
+    return [(start_ns + k * 300_000_000, start_ns + (k + 1) * 300_000_000)
+            for k, b in enumerate(symbols) if b]
+
+
 def link_second(sail: Sail, fsw: FlightSoftware, t_ns: int,
                 light: Sequence[tuple[float, list[tuple[int, int]]]] = ()) -> list[can.Message]:
     """One bench second as the flight software sees it: the beacon at ``t_ns`` (sail time),
@@ -444,8 +450,7 @@ def test_a_message_in_the_light_is_received_and_reported() -> None:
     msg = Message(2, BROADCAST, MsgType.DATA, b"\x02", seq=1)
     symbols = encode_symbols(msg)
     start = t0 + 5 * NS + 50_000_000
-    ivs = [(start + k * 300_000_000, start + (k + 1) * 300_000_000)
-           for k, b in enumerate(symbols) if b]
+    ivs = lit_intervals(symbols, start)
     reports = []
     for s in range(0, 35):
         out = link_second(sail, fsw, t0 + s * NS, [(-45.0, ivs)])
@@ -549,8 +554,7 @@ def test_a_neighbour_heard_in_the_light_becomes_the_agents_contact() -> None:
     t0 = 700 * NS
     msg = Message(2, BROADCAST, MsgType.DATA, b"\x02", seq=1)
     start = t0 + 5 * NS + 50_000_000
-    ivs = [(start + k * 300_000_000, start + (k + 1) * 300_000_000)
-           for k, b in enumerate(encode_symbols(msg)) if b]
+    ivs = lit_intervals(encode_symbols(msg), start)
     reports = []
     for s in range(0, 35):
         out = link_second(sail, fsw, t0 + s * NS, [(-45.0, ivs)])
@@ -615,8 +619,7 @@ def test_a_hello_with_an_axis_corrects_the_contacts_led_range() -> None:
     axis = (0.0, math.cos(math.radians(60.0)), math.sin(math.radians(60.0)))
     msg = Message(2, BROADCAST, MsgType.DATA, b"\x02" + pack_axis(axis), seq=1)
     start = t0 + 5 * NS + 50_000_000
-    ivs = [(start + k * 300_000_000, start + (k + 1) * 300_000_000)
-           for k, b in enumerate(encode_symbols(msg)) if b]
+    ivs = lit_intervals(encode_symbols(msg), start)
     for s in range(0, 40):
         link_second(sail, fsw, t0 + s * NS, [(-45.0, ivs)])
         feed(fsw, [sail.heartbeat("ACT_Heartbeat", 3)])
@@ -640,8 +643,7 @@ def test_a_hello_seen_by_the_back_head_is_one_frame_with_the_front_and_flips_the
     t0 = 700 * NS
     msg = Message(2, BROADCAST, MsgType.DATA, b"\x02", seq=1)
     start = t0 + 5 * NS + 50_000_000
-    ivs = [(start + k * 300_000_000, start + (k + 1) * 300_000_000)
-           for k, b in enumerate(encode_symbols(msg)) if b]
+    ivs = lit_intervals(encode_symbols(msg), start)
     for sec in range(0, 35):
         t_ns = t0 + sec * NS
         feed(fsw, sail.beacon(t_ns))
