@@ -6,6 +6,7 @@ deadlines below only turn a hang into a failure.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import select
@@ -212,6 +213,25 @@ class Child:
         return self.proc.wait(timeout)
 
 
+@contextlib.contextmanager
+def sigint_as_from_a_terminal() -> Iterator[None]:
+    """Children started inside get SIGINT's default action, as from a terminal.
+
+    A non-interactive shell starts a background job (``bash .ci/run &``, ``nohup``) with
+    SIGINT ignored, every descendant inherits that, and a Python program that leaves SIGINT
+    to the interpreter (``python -m can.logger``) then never gets its KeyboardInterrupt:
+    Ctrl-C does nothing to it. While pytest catches SIGINT, exec resets it to the default.
+    """
+    ignored = signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    if ignored:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @pytest.fixture
 def spawn(tmp_path: Path) -> Iterator[Callable[..., Child]]:
     """Start helper processes (``spawn(*argv)``); all are reaped at teardown."""
@@ -224,10 +244,11 @@ def spawn(tmp_path: Path) -> Iterator[Callable[..., Child]]:
         if not stderr_lines:
             err = open(tmp_path / f"child-{next(counter)}.stderr", "wb")  # noqa: SIM115
         try:
-            proc = subprocess.Popen(
-                list(argv), stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
-                cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
-            )
+            with sigint_as_from_a_terminal():
+                proc = subprocess.Popen(
+                    list(argv), stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
+                    cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+                )
         finally:
             if not stderr_lines:
                 err.close()

@@ -262,11 +262,8 @@ def test_cansend_refuses_bad_syntax(arbiter_factory: Callable[..., ArbiterProces
     assert "must be 3 or 8 hex digits" in out.stderr
 
 
-# Known defect, not yet found: in the first full-suite run of a fresh clone (three runs of
-# three on 2026-12-15) can.logger logs the frame but does not exit within 60 s of SIGINT;
-# alone, under load, or in a second full run it exits at once. Kept running, not strict.
-@pytest.mark.xfail(reason="HilBus shutdown after SIGINT can hang on a fresh clone's first "
-                          "full run (cause not found yet)", strict=False)
+# can.logger leaves SIGINT to the interpreter: the spawn fixture gives it the default action
+# even when pytest runs in a background job that ignores SIGINT (conftest says why).
 @pytest.mark.parametrize("how", ["CAN_CONFIG", "--bus-kwargs"])
 def test_python_can_logger_works_on_the_bus(
     how: str, arbiter_factory: Callable[..., ArbiterProcess], spawn: Callable[..., Child],
