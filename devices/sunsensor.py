@@ -75,8 +75,7 @@ class SunSensorDevice(DeviceNode):
         self.ack_result = AckResult.NONE
         self.flash_datasheet = FlashDatasheet()
         self.flash_records = 0
-        self._flash_base_ns = -1
-        self._flash_queued = 0
+        self._flash_next_ns = 0  # the earliest start of the next flash record
         # Flash-frame timing for the world: (sim ns, mode, first exposure, period, exposure,
         # threshold σ), queued until the process publishes it.
         self.pending_effects: list[tuple[int, int, int, int, int, float]] = []
@@ -114,11 +113,11 @@ class SunSensorDevice(DeviceNode):
         mid = self.clock.sail_ns(image.sim_time_ns + image.exposure_ns // 2)
         base = max(image.sim_time_ns + image.exposure_ns, now_ns) + self.latency_ns
         # Readouts that come together leave one record after the other (a record's frames
-        # back to back, ICD "Multi-frame records"), not interleaved by arbitration.
-        if base != self._flash_base_ns:
-            self._flash_base_ns, self._flash_queued = base, 0
-        at = base + self._flash_queued * FLASH_RECORD_SPACING_NS
-        self._flash_queued += 1
+        # back to back, ICD "Multi-frame records"), not interleaved by arbitration, and in
+        # the order of their exposures: a readout whose exposure ended after the others'
+        # (the one that straddled the world's frame end) queues behind them, never between.
+        at = max(base, self._flash_next_ns)
+        self._flash_next_ns = at + FLASH_RECORD_SPACING_NS
         self.flash_records += 1
         return [Out(m, at) for m in flash_record(self, result, mid, face)]
 

@@ -3,6 +3,8 @@ software's independent implementation of the ICD."""
 
 from __future__ import annotations
 
+import itertools
+
 import can
 import numpy as np
 import pytest
@@ -168,6 +170,34 @@ def test_sun_sensor_config_command_sets_mode_rate_threshold_and_acks() -> None:
     st = _sun_status(dev, codec, 2 * NS)
     assert st["AckResult"] == AckResult.REJECTED_RANGE and st["FrameRate_Hz"] == 20
     assert dev.rejected == 1
+
+
+class _Readout:
+    """An empty flash readout (no events): what SunSensorDevice.on_flash_image needs."""
+
+    def __init__(self, sim_time_ns: int, exposure_ns: int) -> None:
+        self.sim_time_ns, self.exposure_ns, self.dropped = sim_time_ns, exposure_ns, 0
+
+    def cutouts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return (np.zeros((0, 5, 5), np.uint16), np.zeros(0, np.int16), np.zeros(0, np.int16))
+
+
+def test_flash_records_leave_in_exposure_order_also_past_the_frame_end() -> None:
+    # 20 Hz: a world frame's 20 readouts come at its end, the last one straddling it. It is
+    # ready 19 ms after the frame end, while the others still queue 2.5 ms apart (47.5 ms):
+    # it must go out behind them, not between (the decoder drops a frame that comes late).
+    dev, codec = SunSensorDevice(SailClockModel()), fsw_codec()
+    _sun_status(dev, codec, 0)
+    dev.on_frame(codec.encode("SUN_ConfigCmd", Mode=2, FrameRate_Hz=20, FlashMinSnr_dB=10.0), 1)
+    outs = [o for k in range(20)
+            for o in dev.on_flash_image(_Readout(20_000_000 + k * 50_000_000, 49_000_000), NS)]
+    heads = sorted((o.at_ns or 0, codec.decode(o.msg).signals["FrameTime_us"]) for o in outs
+                   if o.msg.arbitration_id == 0x242)
+    times = [t for _, t in heads]
+    assert len(times) == 20 and times == sorted(times)
+    ats = [at for at, _ in heads]
+    assert ats[0] == NS + dev.latency_ns
+    assert all(b - a >= 2_500_000 for a, b in itertools.pairwise(ats))
 
 
 def test_sun_sensor_standby_stops_sun_records_and_safe_rejects_config() -> None:
