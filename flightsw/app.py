@@ -104,7 +104,9 @@ from flightsw.icd import Codec, Rx
 from flightsw.plausibility import Plausibility
 
 BEHAVIOURS = ("hold-theta", "sun-track", "edge-on", "agent")
-FLASH_RATE_HZ = 10  # the sun sensor's flash frames for the firefly link (the kernel's 100 ms)
+FLASH_RATE_HZ = 10  # the sun sensor's flash frames for the firefly link, by default (100 ms)
+# flash-frame rates a symbol of 3 frames is a whole number of µs at (the LED's sequence unit)
+FLASH_RATES_HZ = tuple(r for r in range(1, 51) if 1_000_000 % r == 0)
 LED_MAX_SYMBOLS = 320  # per LED_Sequence frame (ICD "LED sequences")
 HELLO_FIRST_NS = 2 * NS  # first hello after boot: the flash records have begun by then
 NEIGHBOUR_VIEW_NS = 600 * NS  # "in view": heard from within this much sail time
@@ -136,7 +138,8 @@ class Config:
     firefly_hello_s: float = 120.0  # a broadcast hello every this many sail s (0: never)
     firefly_request_to: int | None = None  # with each hello, a service request to this id
     firefly_led_w_sr: float | None = None  # senders' calibrated intensity here, for ranges
-    firefly_latency_ms: float = 2000.0  # the kernel's report_latency (FireflyConfig)
+    firefly_frame_rate_hz: int = FLASH_RATE_HZ  # the sun sensor's flash frames per second
+    firefly_latency_ms: float | None = None  # the kernel's report_latency; None: the bench's
     firefly_seed: int = 0  # the back-off draws: seed × 1000 + node id
     agent: dict[str, Any] = field(default_factory=dict)  # AgentConfig fields (behaviour agent)
     plausibility: bool = True  # check the sun records and turnings (flightsw.plausibility)
@@ -169,6 +172,14 @@ class Config:
             raise ConfigError(f"agent {cfg.agent!r} given, but behaviour is "
                               f"{cfg.behaviour!r}; expected behaviour 'agent'")
         return cfg
+
+    def report_latency_ms(self) -> float:
+        """The firefly kernel's report latency: ``firefly_latency_ms``, or the lockstep
+        bench's, 2000 ms at 10 Hz and 2.5 ms more per extra flash frame a second (each
+        queued record's bus time; FireflyConfig gives the whole sum)."""
+        if self.firefly_latency_ms is not None:
+            return self.firefly_latency_ms
+        return 2000.0 + 2.5 * (self.firefly_frame_rate_hz - FLASH_RATE_HZ)
 
     def agent_config(self) -> AgentConfig:
         """The Sail Agent's config from the ``agent`` table (step: ``step_deg`` unless the
@@ -208,7 +219,10 @@ class Config:
                       f"this sail's own ({self.firefly_node_id})")
         if self.firefly_led_w_sr is not None and not 0.0 < self.firefly_led_w_sr <= 1e5:
             raise bad("firefly_led_w_sr", "null or a radiant intensity 0 < I ≤ 1e5 W/sr")
-        if not 0.0 <= self.firefly_latency_ms <= 60_000.0:
+        if self.firefly_frame_rate_hz not in FLASH_RATES_HZ:
+            raise bad("firefly_frame_rate_hz", f"one of {FLASH_RATES_HZ} Hz (a symbol of three "
+                      "frames must be a whole number of µs)")
+        if self.firefly_latency_ms is not None and not 0.0 <= self.firefly_latency_ms <= 60_000.0:
             raise bad("firefly_latency_ms", "0 … 60000 ms (records' age plus the wait for a "
                       "frame to act on; the bench needs 2000)")
         if not isinstance(self.firefly_seed, int) or self.firefly_seed < 0:
@@ -266,8 +280,9 @@ class FlightSoftware:
         self.firefly: Firefly | None = None
         if config.firefly:
             self.firefly = Firefly(FireflyConfig(
-                node_id=config.firefly_node_id, frame_period_ns=NS // FLASH_RATE_HZ,
-                report_latency_ns=round(config.firefly_latency_ms * 1e6),
+                node_id=config.firefly_node_id,
+                frame_period_ns=NS // config.firefly_frame_rate_hz,
+                report_latency_ns=round(config.report_latency_ms() * 1e6),
                 seed=config.firefly_seed * 1000 + config.firefly_node_id,
                 led_intensity_w_sr=config.firefly_led_w_sr, led_sequences=True,
                 lead_symbols=1, contend_at_boot=True,
@@ -439,7 +454,8 @@ class FlightSoftware:
         """What the configuration asks for once the sail's clock is known."""
         out = []
         if self.config.read_flashes or self.config.firefly:
-            out.append(self.codec.encode("SUN_ConfigCmd", Mode=2, FrameRate_Hz=FLASH_RATE_HZ,
+            out.append(self.codec.encode("SUN_ConfigCmd", Mode=2,
+                                         FrameRate_Hz=self.config.firefly_frame_rate_hz,
                                          FlashMinSnr_dB=10.0))
         if self.config.stereo_track:
             c = self.config

@@ -108,6 +108,8 @@ FLOAT = (int, float)
 DEVICE_KINDS = ("sunsensor", "actuator", "clock", "led", "stereo", "shutter")
 DEFAULT_DEVICES = ("sunsensor", "actuator", "clock")
 BEHAVIOURS = ("hold-theta", "sun-track", "edge-on", "agent")
+# the flight software's flash-frame rates (flightsw.app.FLASH_RATES_HZ; a test keeps them one)
+FLASH_RATES_HZ = tuple(r for r in range(1, 51) if 1_000_000 % r == 0)
 # The Sail Agent's settings ([sail.fsw.agent]; flightsw.agent.AgentConfig), defaults from
 # hil.grouping_study.StudyConfig: its spheres, spacing and neighbours.
 AGENT_SCHEMA: dict[str, Any] = {
@@ -201,6 +203,10 @@ FSW_SCHEMA: dict[str, Any] = {
     "firefly": Field(bool, False),
     "firefly_hello_s": Field(FLOAT, 120.0, False, lambda v: v == 0 or 1.0 <= v <= 1e6,
                              "0 (no hellos) or 1 … 1e6 s of sail time between hellos"),
+    "firefly_frame_rate_hz": Field(int, 10, False, lambda v: v in FLASH_RATES_HZ,
+                                   "the sun sensor's flash frames per second, one of "
+                                   + ", ".join(map(str, FLASH_RATES_HZ))
+                                   + " (a firefly symbol is three frames)"),
     "firefly_request_to": _f(int, 0, 0, 254, unit="the firefly id (sail index + 1) to send "
                                                   "a service request with each hello; 0 none"),
     "firefly_led_w_sr": _f(FLOAT, 0.0, 0.0, 1e5, unit="W/sr, the senders' calibrated LED "

@@ -130,6 +130,7 @@ def fsw_config(sc: Scenario, sail: dict[str, Any], run: str, endpoint: str) -> d
         "firefly": f["firefly"],
         "firefly_node_id": sc.sails.index(sail) + 1,
         "firefly_hello_s": f["firefly_hello_s"],
+        "firefly_frame_rate_hz": f["firefly_frame_rate_hz"],
         "firefly_request_to": f["firefly_request_to"] or None,
         "firefly_led_w_sr": f["firefly_led_w_sr"] or None,
         "firefly_seed": int(sc.data["run"]["seed"]),

@@ -16,12 +16,13 @@ import pytest
 from devices.icd import dbc_path, encode_with_crc, load_database
 from flightsw import ConfigError
 from flightsw.agent import SunFix, pack_axis, sun_body_from_fix, unpack_axis
-from flightsw.app import Config, FlightSoftware
+from flightsw.app import FLASH_RATES_HZ, Config, FlightSoftware
 from flightsw.behaviours import Layer, Mode, Turn
 from flightsw.drivers import FlashRecord, FlashRecordDriver
 from flightsw.firefly import BROADCAST, LedSequence, Message, MsgType, encode_symbols
 from flightsw.icd import Codec, RxStatus, crc8
 from flightsw.plausibility import STUCK_RECORDS
+from hil import scenario
 
 DB = load_database()
 NS = 1_000_000_000
@@ -402,9 +403,26 @@ def test_flash_records_are_assembled_and_incomplete_ones_dropped() -> None:
 def test_firefly_config_is_checked_with_the_key() -> None:
     for key, value in (("firefly_node_id", 255), ("firefly_hello_s", 0.5),
                        ("firefly_request_to", 1), ("firefly_led_w_sr", -1.0),
-                       ("firefly_latency_ms", -1.0), ("firefly_seed", -3)):
+                       ("firefly_latency_ms", -1.0), ("firefly_seed", -3),
+                       ("firefly_frame_rate_hz", 30)):
         with pytest.raises(ConfigError, match=key):
             Config.from_dict({"dbc": "x", "firefly": True, key: value})
+
+
+def test_flash_frame_rate_sets_the_symbol_and_the_bench_latency() -> None:
+    # 30 Hz is refused above: three 33.3 ms frames are no whole number of µs.
+    assert FLASH_RATES_HZ == scenario.FLASH_RATES_HZ  # the schema offers what the app takes
+    assert 20 in FLASH_RATES_HZ and 30 not in FLASH_RATES_HZ
+    fsw = make_link(firefly_node_id=4, firefly_frame_rate_hz=20)
+    assert fsw.firefly is not None
+    assert fsw.firefly.config.symbol_ns == 150_000_000
+    # 2.5 ms of bus per record and second more than at 10 Hz; an explicit latency wins.
+    assert fsw.firefly.config.report_latency_ns == 2_025_000_000
+    assert Config.from_dict({"dbc": "x", "firefly_frame_rate_hz": 20,
+                             "firefly_latency_ms": 1500.0}).report_latency_ms() == 1500.0
+    out = link_second(Sail(), fsw, 5000 * NS)
+    (cfg,) = [Codec(dbc_path()).decode(m).signals for m in out if m.arbitration_id == 0x0C0]
+    assert cfg["Mode"] == 2 and cfg["FrameRate_Hz"] == 20
 
 
 def test_boot_sets_flash_mode_then_a_hello_goes_out_as_one_led_sequence() -> None:

@@ -147,3 +147,23 @@ def test_the_back_head_sees_a_beacon_behind_the_sail() -> None:
             assert abs(f.signals["Alpha_deg"]) < 0.1 and abs(f.signals["Beta_deg"]) < 0.1
         fsw = b.fsw[0]
         assert fsw.back_flashes.records == len(heads) and fsw.back_flashes.dropped == 0
+
+
+def test_firefly_link_at_20_hz_loses_no_frame_and_halves_the_symbol() -> None:
+    """scenarios/firefly.toml's three sails with flash frames at 20 Hz: every record the
+    sensors send reaches each decoder in order (none dropped as late), the senders'
+    symbols measure 150 ms in the receivers' clocks (to their clocks' drift), and every
+    sail decodes both others' hellos."""
+    b = InProcessBench(load("scenarios/firefly.toml",
+                            ["run.duration_s=120", "sail.*.fsw.firefly_frame_rate_hz=20"]))
+    b.run()
+    for i, fsw in enumerate(b.fsw):
+        ff = fsw.firefly
+        assert ff is not None
+        records = b.devices[i]["sunsensor"].flash_records
+        assert records >= 20 * 110
+        assert ff.decoder.counters.frames == fsw.flashes.records >= records - 1
+        heard = {r.msg.src for _, r in fsw.link_rx}
+        assert heard == {1, 2, 3} - {i + 1}, (i, heard)
+        for _, r in fsw.link_rx:
+            assert r.symbol_ns == pytest.approx(150e6, rel=200e-6)

@@ -55,6 +55,8 @@ def test_defaults_fill_a_minimal_file(tmp_path: Path) -> None:
          "fault[0].end_s", "after start_s"),
         ("sail = 3", "sail", "list of tables"),
         ("[[sail]]\nname='a'\ndevices=['actuator']", "sail[0].devices", "needs 'sunsensor'"),
+        ("[[sail]]\nname='a'\n[sail.fsw]\nfirefly_frame_rate_hz=30",
+         "sail[0].fsw.firefly_frame_rate_hz", "10, 16, 20, 25"),
     ],
 )
 def test_bad_values_name_file_field_and_expectation(
