@@ -11,10 +11,10 @@ sensor in SUN_AND_FLASH mode at the kernel's frame rate, each complete flash rec
 the kernel, then a poll; a poll on each beacon too. A transmission the kernel starts goes to
 the LED array whole, as LED_Sequence frames played on the LED's own clock (≤ 320 symbols
 each, the first replacing, the rest appended); an abort as the LED_Cmd OFF the kernel
-gives. It queues a broadcast hello carrying its id every ``firefly_hello_s`` (and, if
-``firefly_request_to`` is set, a service request to that sail), answers requests with its
-id and the number of sails in view, and reports the link each second in FSW_Link. The
-messages received are kept in ``link_rx`` (tests read them).
+gives. It queues a broadcast hello (its id; an agent's: its LED axis) every
+``firefly_hello_s`` (and, if ``firefly_request_to`` is set, a service request to that
+sail), answers requests with its id and the number of sails in view, and reports the link
+each second in FSW_Link. The messages received are kept in ``link_rx`` (tests read them).
 
 The flight software knows only the beacon's time, and acts only when a frame comes: the
 beacon and the flash records (all within a few tens of ms of the beacon) are when it can
@@ -31,12 +31,13 @@ firefly link as a contact (bearing from the flash's α, β; range √(I/E) from 
 irradiance; one measurement per message heard) and device health (a lost sun sensor or
 actuator: SAFE). Its turning goes out as ACT_TurnCmd with the agent's step, and FSW_Agent
 (state, winning layer, configuration, target, nearest contact) follows FSW_Estimates,
-whose Behaviour carries the same layer. An agent's hello carries its id and its LED axis
-(:func:`flightsw.agent.pack_axis`, stamped as the transmission starts, the agent holding
-still until it ends), and a neighbour's hello gives its contact that axis, so that the
-agent takes the off-axis cos ψ out of the range. The sensor's ±60° field is all the agent
-sees, unless the sensor has a back head (SUN_BackFlash…): its records are joined with the
-front head's of the same exposure, and its bearings turned into the body frame.
+whose Behaviour carries the same layer. An agent's hello carries its LED axis alone (its
+id is the frame header's source; :func:`flightsw.agent.pack_axis`, stamped as the
+transmission starts, the agent holding still until it ends), and a neighbour's hello
+gives its contact that axis, so that the agent takes the off-axis cos ψ out of the range.
+The sensor's ±60° field is all the agent sees, unless the sensor has a back head
+(SUN_BackFlash…): its records are joined with the front head's of the same exposure, and
+its bearings turned into the body frame.
 
 :func:`main` is the thin process around it: ``python -m flightsw --config FILE`` (or flags),
 opening its bus with ``can.Bus(interface=…, channel=…, **kwargs)``.
@@ -547,9 +548,9 @@ class FlightSoftware:
             return
         self.next_hello_ns += round(c.firefly_hello_s * NS)
         me = c.firefly_node_id
-        hello = bytes([me])
-        if self.agent is not None:  # and its LED axis, stamped again as it starts
-            hello += pack_axis(self.agent.led_axis_s())
+        # An agent's hello is its LED axis alone, stamped again as it starts (its id is
+        # the header's source: 8 symbols fewer); other sails' is their id.
+        hello = pack_axis(self.agent.led_axis_s()) if self.agent is not None else bytes([me])
         ff.send(Message(me, BROADCAST, MsgType.DATA, hello, self.hellos & 3), now)
         if c.firefly_request_to is not None:
             ff.send(Message(me, c.firefly_request_to, MsgType.REQUEST, bytes([me]),
@@ -557,17 +558,15 @@ class FlightSoftware:
         self.hellos += 1
 
     def _is_hello(self, m: Message) -> bool:
-        """An agent's hello: a broadcast DATA of its id and its LED axis (3 bytes)."""
-        return (m.dst == BROADCAST and m.type is MsgType.DATA and len(m.payload) == 3
-                and m.payload[0] == m.src)
+        """An agent's hello: a broadcast DATA of its LED axis (2 bytes, pack_axis)."""
+        return m.dst == BROADCAST and m.type is MsgType.DATA and len(m.payload) == 2
 
     def _stamp(self, m: Message) -> Message:
         """A hello starting now states the LED axis now (the agent holds still until it
         ends, see Senses.hold), not when it was queued."""
         if self.agent is None or m.src != self.config.firefly_node_id or not self._is_hello(m):
             return m
-        return Message(m.src, m.dst, m.type, m.payload[:1] + pack_axis(self.agent.led_axis_s()),
-                       m.seq)
+        return Message(m.src, m.dst, m.type, pack_axis(self.agent.led_axis_s()), m.seq)
 
     def _sequence_frames(self, seq: LedSequence) -> list[can.Message]:
         out = []
@@ -628,7 +627,7 @@ class FlightSoftware:
         ff.on_flash_frame(rec.frame_time_ns, rec.flashes, exposure_ns=rec.exposure_ns)
         for r in ff.received():
             if self._is_hello(r.msg):
-                self._axes[r.msg.src] = (r.end_ns, unpack_axis(r.msg.payload[1:3]))
+                self._axes[r.msg.src] = (r.end_ns, unpack_axis(r.msg.payload))
             self.link_rx_count += 1
             self.link_last = r.msg
             if len(self.link_rx) < LINK_RX_KEEP:

@@ -623,9 +623,9 @@ def test_an_agents_hello_states_its_led_axis_and_it_holds_still_while_sending() 
         if fsw.firefly.transmitting and 0x0B0 in {m.arbitration_id for m in out}:
             turns_while_sending.append(turn_of(out))
     ((axis, msg, seq),) = sent
-    # The payload: its id, then its LED axis as it was when the light began (the agent had
-    # been turning away from the 30° sun until then).
-    assert msg.payload == bytes([4]) + pack_axis(axis)
+    # The payload: its LED axis as it was when the light began (the agent had been turning
+    # away from the 30° sun until then); its id is the header's source.
+    assert msg.src == 4 and msg.payload == pack_axis(axis)
     want = (0, *encode_symbols(msg))
     assert [(seq["bits"] >> k) & 1 for k in range(len(want))] == list(want)
     assert turns_while_sending and set(turns_while_sending) == {Turn.NONE}
@@ -635,7 +635,7 @@ def test_a_hello_with_an_axis_corrects_the_contacts_led_range() -> None:
     fsw, sail = make_agent(), Sail()
     t0 = 700 * NS
     axis = (0.0, math.cos(math.radians(60.0)), math.sin(math.radians(60.0)))
-    msg = Message(2, BROADCAST, MsgType.DATA, b"\x02" + pack_axis(axis), seq=1)
+    msg = Message(2, BROADCAST, MsgType.DATA, pack_axis(axis), seq=1)
     start = t0 + 5 * NS + 50_000_000
     ivs = lit_intervals(encode_symbols(msg), start)
     for s in range(0, 40):
