@@ -74,10 +74,11 @@ Medium access (the paper's §6.2 flashing protocol)
    contention that follows, 4. but answers a service request addressed to it: the answer
    goes out in a reserved answer slot right after the request, before anyone may contend.
 5. When the channel falls silent the others contend: after the contention offset (long
-   enough for an answer to have started and been seen) each draws a slot uniformly in
-   [0, CW − 1] and transmits in it unless it saw light first. A slot lasts the reporting
-   latency plus a few frames, so a transmission in slot j is seen by every sail before
-   slot j + 1 begins: only equal draws collide.
+   enough for an answer to have started and been seen; only the quiet's if the light
+   that ended was a whole message, decoded or its own, that asks no answer) each draws a
+   slot uniformly in [0, CW − 1] and transmits in it unless it saw light first. A slot
+   lasts the reporting latency plus a few frames, so a transmission in slot j is seen by
+   every sail before slot j + 1 begins: only equal draws collide.
    The law is binary exponential back-off (CW doubles after a collision, from ``cw_min``
    to ``cw_max``, and returns to ``cw_min`` after a success) rather than p-persistence,
    because the number of contenders is not known in advance (sails come in and out of
@@ -827,9 +828,14 @@ class FireflyConfig:
         """From the last light to the first contention slot: the quiet must be seen
         (6 symbols of darkness, reported) and an answer must have had its slot and been
         seen."""
-        quiet = 6 * self.symbol_ns + self.report_latency_ns
         answer = 2 * self.report_latency_ns + 3 * self.frame_period_ns + self.guard_ns
-        return max(quiet, answer) + self.guard_ns
+        return max(self.quiet_offset_ns - self.guard_ns, answer) + self.guard_ns
+
+    @property
+    def quiet_offset_ns(self) -> int:
+        """The same after a light known to have ended a message that asks no answer (one
+        decoded whole, not a service request, or this sail's own): only the quiet."""
+        return 6 * self.symbol_ns + self.report_latency_ns + self.guard_ns
 
 
 @dataclass(frozen=True, slots=True)
@@ -925,6 +931,9 @@ class Firefly:
         self._commands: deque[LedCommand] = deque()
         self._sequences: deque[LedSequence] = deque()
         self._own_last_light = -(2**62)
+        # The end of the last whole message known (heard or sent) and whether it was a
+        # service request (an answer slot follows it): the contention offset after it.
+        self._last_message: tuple[int, bool] = (-(2**62), True)
         self._cw = config.cw_min
         self._backoff: int | None = None
         self._epoch: int | None = None
@@ -983,6 +992,8 @@ class Firefly:
         m, me, cfg = r.msg, self.config.node_id, self.config
         if m.src == me:
             return
+        if r.end_ns >= self._last_message[0]:
+            self._last_message = (r.end_ns, m.type is MsgType.REQUEST)
         rng = None
         if cfg.led_intensity_w_sr is not None and r.irradiance_w_m2 > 0.0:
             rng = math.sqrt(cfg.led_intensity_w_sr / r.irradiance_w_m2)
@@ -1008,6 +1019,17 @@ class Firefly:
     def _busy_until(self) -> int:
         """The last light anyone is known to have made (this sail's included)."""
         return max(self.decoder.last_light_end_ns, self._own_last_light, self._listen_from)
+
+    def _epoch_after(self, busy: int) -> int:
+        """The first contention slot after the last light, ``busy``: the quiet alone if
+        that light ended a whole message that asks no answer (within the frames' slack:
+        the decoder places a light's end to a frame), else room for an answer too. Sails
+        that did not decode it wait the longer offset; they only lose the round."""
+        cfg = self.config
+        end, request = self._last_message
+        if not request and abs(busy - end) <= cfg.guard_ns:
+            return busy + cfg.quiet_offset_ns
+        return busy + cfg.contention_offset_ns
 
     def _check_collision(self) -> None:
         tx = self._tx
@@ -1088,6 +1110,7 @@ class Firefly:
             tx.record.end_ns = tx.end_ns
             self._tx = None
             self.counters.completed += 1
+            self._last_message = (tx.end_ns, tx.msg.type is MsgType.REQUEST)
             if not tx.answer:
                 self._cw = cfg.cw_min
             self._backoff = None
@@ -1106,7 +1129,7 @@ class Firefly:
             self.state = MacState.IDLE
             return self.state
         busy = self._busy_until()
-        epoch = busy + cfg.contention_offset_ns
+        epoch = self._epoch_after(busy)
         if self._epoch is not None and epoch != self._epoch:
             # Someone else's light: freeze the back-off, keep the idle slots that passed.
             first = self.decoder.first_light_after(self._epoch)
@@ -1145,8 +1168,7 @@ class Firefly:
         if self._answers:
             times.append(min(a for a, _ in self._answers))
         if self._queue:
-            busy = self._busy_until()
-            epoch = busy + cfg.contention_offset_ns
+            epoch = self._epoch_after(self._busy_until())
             if self._epoch == epoch and self._backoff is not None:
                 times.append(epoch + self._backoff * cfg.slot_ns)
             else:

@@ -219,10 +219,11 @@ class Net:
     bearing whenever the LED overlaps its exposure; records come 10 ms after exposure;
     each kernel is polled at every record and at the wake-up times it asks for."""
 
-    def __init__(self, n: int, seed: int, cw_min: int = 8) -> None:
+    def __init__(self, n: int, seed: int, cw_min: int = 8, latency_ns: int = LAT) -> None:
         rng = random.Random(seed)
         self.offsets = [rng.randrange(100 * NS) for _ in range(n)]
-        self.ff = [Firefly(FireflyConfig(node_id=i + 1, report_latency_ns=LAT, cw_min=cw_min,
+        self.ff = [Firefly(FireflyConfig(node_id=i + 1, report_latency_ns=latency_ns,
+                                         cw_min=cw_min,
                                          seed=seed * 100 + i, led_intensity_w_sr=4.0))
                    for i in range(n)]
         self.lit: list[list[list[float]]] = [[] for _ in range(n)]
@@ -334,8 +335,30 @@ def test_others_stop_and_observe() -> None:
     net.run_until(a_end + 60 * NS)
     assert len(b.log) == 1 and not b.log[0].aborted
     b_start = net._sim(1, b.log[0].start_ns)
-    assert b_start >= a_end + b.config.contention_offset_ns - 2 * P
+    assert b_start >= a_end + b.config.quiet_offset_ns - 2 * P  # A's asked no answer
     assert [r.msg.payload for r in a.received()] == [b"me too"]
+
+
+@pytest.mark.parametrize(("kind", "dst"), [(MsgType.DATA, 0xFF), (MsgType.DATA, 3),
+                                           (MsgType.REQUEST, 9)])
+def test_contention_waits_for_an_answer_only_after_a_service_request(
+        kind: MsgType, dst: int) -> None:
+    """With a window of one slot B starts at the first contention slot: the quiet alone
+    (6 dark symbols, reported) after a message that asks no answer, the answer's slot too
+    after a service request (to sail 9, who is not there to answer). With the bench's 2 s
+    latency the answer's slot is the longer (records only come at world frames)."""
+    net = Net(2, seed=3, cw_min=1, latency_ns=2 * NS)
+    b = net.ff[1]
+    cfg = b.config
+    assert cfg.contention_offset_ns - cfg.quiet_offset_ns > 5 * P  # the answer's slot
+    a_end = start(net, 0, Message(1, dst, kind, b"x"))
+    net.run_until(5 * NS)
+    b.send(Message(2, 0xFF, MsgType.DATA, b"me"), net.sail(1, net.t))
+    net.run_until(a_end + 60 * NS)
+    assert len(b.log) == 1 and not b.log[0].aborted
+    wait = net._sim(1, b.log[0].start_ns) - a_end
+    offset = cfg.contention_offset_ns if kind is MsgType.REQUEST else cfg.quiet_offset_ns
+    assert offset - 2 * P <= wait <= offset + 2 * P, (wait / NS, offset / NS)
 
 
 def test_concerned_sail_gives_up_its_turn_but_answers_a_service_request() -> None:
