@@ -49,6 +49,7 @@ __all__ = [
     "SPEED_OF_LIGHT_M_S",
     "EmissionLike",
     "Emitter",
+    "FlashGeometry",
     "LedLayout",
     "OnInterval",
     "OpticalBody",
@@ -286,6 +287,113 @@ def on_intervals(emissions: Sequence[EmissionLike], t0_ns: int, t1_ns: int) -> l
     return out
 
 
+@dataclass(frozen=True, slots=True)
+class _LedPath:
+    """One LED's path to the receiver, fixed while the bodies hold still (a world frame)."""
+
+    led: int
+    delay_ns: int  # light time
+    beam: float  # cos^n ψ
+    dir_s: FloatArray
+    distance_m: float
+    cos_psi: float
+    in_fov: bool
+
+
+class FlashGeometry:
+    """The geometry of every emitter's LEDs as the receiver's sensor sees them: what
+    :func:`flashes_seen` computes once, kept for many exposures while the bodies hold
+    still (``seen`` gives the same flashes as :func:`flashes_seen` would)."""
+
+    def __init__(self, emitters: Sequence[Emitter], receiver: OpticalBody,
+                 pose: SensorPose | None = None, *, include_outside_fov: bool = False) -> None:
+        pose = pose if pose is not None else SensorPose()
+        to_sensor = _sensor_from_inertial(receiver, pose)
+        rx_pos = np.asarray(receiver.pos_m, dtype=np.float64) + inertial_from_body(receiver) @ \
+            np.asarray(pose.position_body_m, dtype=np.float64)
+        self._sun_s = to_sensor @ (-rx_pos / np.linalg.norm(rx_pos))
+        cos_fov = math.cos(math.radians(pose.fov_deg))
+        self._emitters: list[tuple[int, Emitter, list[_LedPath]]] = []
+        for k, em in enumerate(emitters):
+            m = inertial_from_body(em.body)
+            layout = em.layout
+            pos_b = np.asarray(layout.positions_body_m, dtype=np.float64)
+            nrm_b = np.asarray(layout.normals_body, dtype=np.float64)
+            led_pos = np.asarray(em.body.pos_m, dtype=np.float64) + pos_b @ m.T
+            led_nrm = nrm_b @ m.T
+            los = rx_pos - led_pos  # LED → receiver, inertial
+            dist = np.sqrt(np.einsum("ij,ij->i", los, los))
+            if np.any(dist <= 0.0):
+                raise OpticalConfigError(f"emitter {k} has an LED at the receiver's sensor")
+            u = los / dist[:, None]
+            cos_psi = np.einsum("ij,ij->i", u, led_nrm)
+            # The light left the LED d/c before it arrives: look back by the light time.
+            delay_ns = np.rint(dist / SPEED_OF_LIGHT_M_S * 1e9).astype(np.int64)
+            paths = []
+            for i in range(len(dist)):
+                if cos_psi[i] <= 0.0:
+                    continue  # behind its face
+                dir_s = to_sensor @ (-u[i])
+                in_fov = float(dir_s[2]) >= cos_fov
+                if not (in_fov or include_outside_fov):
+                    continue
+                paths.append(_LedPath(i, int(delay_ns[i]),
+                                      float(cos_psi[i]) ** layout.beam_exponent, dir_s,
+                                      float(dist[i]), float(cos_psi[i]), in_fov))
+            if paths:
+                self._emitters.append((k, em, paths))
+
+    def seen(self, exposure_start_ns: int, exposure_ns: int) -> list[SeenFlash]:
+        """The flashes of one exposure (sim ns at the receiver), as :func:`flashes_seen`."""
+        if exposure_ns <= 0:
+            raise OpticalConfigError(f"exposure_ns = {exposure_ns!r}: expected > 0")
+        t0, t1 = int(exposure_start_ns), int(exposure_start_ns) + int(exposure_ns)
+        seen: list[SeenFlash] = []
+        for k, em, paths in self._emitters:
+            by_delay: dict[int, list[OnInterval]] = {}
+            for p in paths:
+                i, d = p.led, p.delay_ns
+                if d not in by_delay:
+                    by_delay[d] = on_intervals(em.emissions, t0 - d, t1 - d)
+                intervals = by_delay[d]
+                if not intervals:
+                    continue
+                energy_s = 0.0  # ∫ I₀(t) dt over the exposure, W·s/sr (on axis)
+                on_ns = 0
+                peak = 0.0
+                for iv in intervals:
+                    if i >= len(iv.intensity_w_sr) or iv.intensity_w_sr[i] <= 0.0:
+                        continue
+                    dt = iv.end_ns - iv.start_ns
+                    energy_s += iv.intensity_w_sr[i] * dt * 1e-9
+                    on_ns += dt
+                    peak = max(peak, iv.intensity_w_sr[i])
+                if on_ns == 0:
+                    continue
+                dir_s, beam = p.dir_s, p.beam
+                cos_inc = float(dir_s[2])
+                d2 = p.distance_m ** 2
+                ta = float(dir_s[0] / dir_s[2]) if cos_inc > 0.0 else math.nan
+                tb = float(dir_s[1] / dir_s[2]) if cos_inc > 0.0 else math.nan
+                seen.append(SeenFlash(
+                    emitter=k,
+                    led=i,
+                    direction_sensor=(float(dir_s[0]), float(dir_s[1]), float(dir_s[2])),
+                    tan_alpha=ta,
+                    tan_beta=tb,
+                    distance_m=p.distance_m,
+                    incidence_rad=math.acos(max(-1.0, min(1.0, cos_inc))),
+                    beam_angle_rad=math.acos(min(1.0, p.cos_psi)),
+                    intensity_w_sr=peak * beam,
+                    irradiance_w_m2=peak * beam / d2,
+                    on_time_s=on_ns * 1e-9,
+                    fluence_j_m2=energy_s * beam / d2,
+                    sun_angle_rad=_angle(dir_s, self._sun_s),
+                    in_fov=bool(p.in_fov),
+                ))
+        return seen
+
+
 def flashes_seen(
     emitters: Sequence[Emitter],
     receiver: OpticalBody,
@@ -307,81 +415,13 @@ def flashes_seen(
 
     Returns:
         One :class:`SeenFlash` per LED with non-zero fluence in the exposure (and in the
-        field of view unless asked otherwise), ordered by emitter then LED.
+        field of view unless asked otherwise), ordered by emitter then LED. Many exposures
+        of bodies that hold still: :class:`FlashGeometry` once, then its ``seen``.
     """
-    pose = pose if pose is not None else SensorPose()
     if exposure_ns <= 0:
         raise OpticalConfigError(f"exposure_ns = {exposure_ns!r}: expected > 0")
-    to_sensor = _sensor_from_inertial(receiver, pose)
-    rx_pos = np.asarray(receiver.pos_m, dtype=np.float64) + inertial_from_body(receiver) @ \
-        np.asarray(pose.position_body_m, dtype=np.float64)
-    sun_s = to_sensor @ (-rx_pos / np.linalg.norm(rx_pos))
-    cos_fov = math.cos(math.radians(pose.fov_deg))
-    t0, t1 = int(exposure_start_ns), int(exposure_start_ns) + int(exposure_ns)
-    seen: list[SeenFlash] = []
-    for k, em in enumerate(emitters):
-        m = inertial_from_body(em.body)
-        layout = em.layout
-        pos_b = np.asarray(layout.positions_body_m, dtype=np.float64)
-        nrm_b = np.asarray(layout.normals_body, dtype=np.float64)
-        led_pos = np.asarray(em.body.pos_m, dtype=np.float64) + pos_b @ m.T
-        led_nrm = nrm_b @ m.T
-        los = rx_pos - led_pos  # LED → receiver, inertial
-        dist = np.sqrt(np.einsum("ij,ij->i", los, los))
-        if np.any(dist <= 0.0):
-            raise OpticalConfigError(f"emitter {k} has an LED at the receiver's sensor")
-        u = los / dist[:, None]
-        cos_psi = np.einsum("ij,ij->i", u, led_nrm)
-        # The light left the LED d/c before it arrives: look back by the light time.
-        delay_ns = np.rint(dist / SPEED_OF_LIGHT_M_S * 1e9).astype(np.int64)
-        by_delay: dict[int, list[OnInterval]] = {}
-        for i in range(len(dist)):
-            if cos_psi[i] <= 0.0:
-                continue  # behind its face
-            d = int(delay_ns[i])
-            if d not in by_delay:
-                by_delay[d] = on_intervals(em.emissions, t0 - d, t1 - d)
-            intervals = by_delay[d]
-            if not intervals:
-                continue
-            beam = float(cos_psi[i]) ** layout.beam_exponent
-            energy_s = 0.0  # ∫ I₀(t) dt over the exposure, W·s/sr (on axis)
-            on_ns = 0
-            peak = 0.0
-            for iv in intervals:
-                if i >= len(iv.intensity_w_sr) or iv.intensity_w_sr[i] <= 0.0:
-                    continue
-                dt = iv.end_ns - iv.start_ns
-                energy_s += iv.intensity_w_sr[i] * dt * 1e-9
-                on_ns += dt
-                peak = max(peak, iv.intensity_w_sr[i])
-            if on_ns == 0:
-                continue
-            dir_s = to_sensor @ (-u[i])
-            cos_inc = float(dir_s[2])
-            in_fov = cos_inc >= cos_fov
-            if not (in_fov or include_outside_fov):
-                continue
-            d2 = float(dist[i]) ** 2
-            ta = float(dir_s[0] / dir_s[2]) if cos_inc > 0.0 else math.nan
-            tb = float(dir_s[1] / dir_s[2]) if cos_inc > 0.0 else math.nan
-            seen.append(SeenFlash(
-                emitter=k,
-                led=i,
-                direction_sensor=(float(dir_s[0]), float(dir_s[1]), float(dir_s[2])),
-                tan_alpha=ta,
-                tan_beta=tb,
-                distance_m=float(dist[i]),
-                incidence_rad=math.acos(max(-1.0, min(1.0, cos_inc))),
-                beam_angle_rad=math.acos(min(1.0, float(cos_psi[i]))),
-                intensity_w_sr=peak * beam,
-                irradiance_w_m2=peak * beam / d2,
-                on_time_s=on_ns * 1e-9,
-                fluence_j_m2=energy_s * beam / d2,
-                sun_angle_rad=_angle(dir_s, sun_s),
-                in_fov=bool(in_fov),
-            ))
-    return seen
+    return FlashGeometry(emitters, receiver, pose, include_outside_fov=include_outside_fov
+                         ).seen(exposure_start_ns, exposure_ns)
 
 
 def _angle(a: FloatArray, b: FloatArray) -> float:

@@ -44,9 +44,9 @@ from envsim.messages_shutter import ShutterPattern, ShutterSamples
 from envsim.messages_stereo import StereoImage, StereoRigState
 from envsim.optical import (
     Emitter,
+    FlashGeometry,
     OpticalBody,
     SensorPose,
-    flashes_seen,
     inertial_from_body,
     on_intervals,
 )
@@ -387,8 +387,9 @@ class World:
         k0 = max(0, -(-(t0_ns - c.first_exposure_ns) // c.period_ns))
         out = []
         start = c.first_exposure_ns + k0 * c.period_ns
-        while start < t1_ns:
-            seen = flashes_seen(emitters, receiver, start, c.exposure_ns, pose)
+        geometry = FlashGeometry(emitters, receiver, pose) if start < t1_ns else None
+        while geometry is not None and start < t1_ns:
+            seen = geometry.seen(start, c.exposure_ns)
             readout, _ = render_seen_flashes(seen, self._flash_background(i, c, face), rng)
             out.append(flash_image_message(readout, start, cls))
             start += c.period_ns
