@@ -224,8 +224,8 @@ class Config:
             raise bad("firefly_frame_rate_hz", f"one of {FLASH_RATES_HZ} Hz (a symbol of three "
                       "frames must be a whole number of µs)")
         if self.firefly_latency_ms is not None and not 0.0 <= self.firefly_latency_ms <= 60_000.0:
-            raise bad("firefly_latency_ms", "0 … 60000 ms (records' age plus the wait for a "
-                      "frame to act on; the bench needs 2000)")
+            raise bad("firefly_latency_ms", "null or 0 … 60000 ms (records' age plus the "
+                      "wait for a frame to act on; null: the bench's, 2000 at 10 Hz)")
         if not isinstance(self.firefly_seed, int) or self.firefly_seed < 0:
             raise bad("firefly_seed", "an integer ≥ 0")
 
