@@ -8,8 +8,8 @@ frame at the instant the frame ends, and scheduled frames enter the wire at thei
 the order and timing on each bus are those of an ideal real-time system. Deterministic.
 
 ``python -m hil.inprocess SCENARIO [--set KEY=VALUE]... [--every S] [--json]`` runs a
-scenario so, for long swarm experiments (an hour of ``grouping.toml`` in about 8 min
-here, against 20 on the bench): a line every ``--every`` simulated seconds (groups, the
+scenario so, for long swarm experiments (an hour of ``grouping.toml`` in about 9 min
+here, against about 10 on the bench): a line every ``--every`` simulated seconds (groups, the
 largest group's share, nearest-neighbour distances, collisions), then the swarm's
 ``group`` block of ``summary.json`` (:class:`hil.launcher.SwarmMetrics`) as JSON.
 """
