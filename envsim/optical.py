@@ -418,8 +418,6 @@ def flashes_seen(
         field of view unless asked otherwise), ordered by emitter then LED. Many exposures
         of bodies that hold still: :class:`FlashGeometry` once, then its ``seen``.
     """
-    if exposure_ns <= 0:
-        raise OpticalConfigError(f"exposure_ns = {exposure_ns!r}: expected > 0")
     return FlashGeometry(emitters, receiver, pose, include_outside_fov=include_outside_fov
                          ).seen(exposure_start_ns, exposure_ns)
 

@@ -385,10 +385,12 @@ class World:
                     for j in range(len(self.cfg.sails)) if j != i and self.led_emissions[j]]
         receiver = OpticalBody.from_arrays(st.pos_m[i], st.attitude[i])
         k0 = max(0, -(-(t0_ns - c.first_exposure_ns) // c.period_ns))
-        out = []
         start = c.first_exposure_ns + k0 * c.period_ns
-        geometry = FlashGeometry(emitters, receiver, pose) if start < t1_ns else None
-        while geometry is not None and start < t1_ns:
+        if start >= t1_ns:
+            return []
+        out = []
+        geometry = FlashGeometry(emitters, receiver, pose)  # the bodies hold still meanwhile
+        while start < t1_ns:
             seen = geometry.seen(start, c.exposure_ns)
             readout, _ = render_seen_flashes(seen, self._flash_background(i, c, face), rng)
             out.append(flash_image_message(readout, start, cls))
