@@ -829,7 +829,7 @@ class FireflyConfig:
         (6 symbols of darkness, reported) and an answer must have had its slot and been
         seen."""
         answer = 2 * self.report_latency_ns + 3 * self.frame_period_ns + self.guard_ns
-        return max(self.quiet_offset_ns - self.guard_ns, answer) + self.guard_ns
+        return max(self.quiet_offset_ns, answer + self.guard_ns)
 
     @property
     def quiet_offset_ns(self) -> int:
