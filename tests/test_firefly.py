@@ -223,8 +223,8 @@ class Net:
         rng = random.Random(seed)
         self.offsets = [rng.randrange(100 * NS) for _ in range(n)]
         self.ff = [Firefly(FireflyConfig(node_id=i + 1, report_latency_ns=latency_ns,
-                                         cw_min=cw_min,
-                                         seed=seed * 100 + i, led_intensity_w_sr=4.0))
+                                         cw_min=cw_min, seed=seed * 100 + i,
+                                         led_intensity_w_sr=4.0))
                    for i in range(n)]
         self.lit: list[list[list[float]]] = [[] for _ in range(n)]
         self.bearing = [(rng.uniform(-40, 40), rng.uniform(-40, 40)) for _ in range(n)]
