@@ -86,6 +86,8 @@ def _load_dbc(path: str) -> cantools.database.can.Database:
 SUN_FLASH_ID = 0x243  # SUN_Flash
 SUN_BACK_FLASH_ID = 0x245  # SUN_BackFlash
 _FLASH_IDS = (SUN_FLASH_ID, SUN_BACK_FLASH_ID)  # keyed by (Counter, FlashIndex)
+# a record's header (SUN_FlashFrame, SUN_BackFlashFrame) → the id of its flashes
+_FLASH_OF_HEADER = {0x242: SUN_FLASH_ID, 0x244: SUN_BACK_FLASH_ID}
 
 
 class Codec:
@@ -147,6 +149,10 @@ class Codec:
                     self.lost_frames += 1
                     lost = True
             self._rx_counter[m.frame_id] = counter
+            if m.frame_id in _FLASH_OF_HEADER:
+                # a new record: its flashes are new whatever key the last flash had (16
+                # records back, with none between, a flash's (Counter, FlashIndex) recurs)
+                self._rx_counter.pop(_FLASH_OF_HEADER[m.frame_id], None)
         try:
             signals = m.decode(data, decode_choices=False, scaling=True)
         except (cantools.database.DecodeError, ValueError):

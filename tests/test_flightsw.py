@@ -683,3 +683,22 @@ def test_a_hello_seen_by_the_back_head_is_one_frame_with_the_front_and_flips_the
     b = sun_body_from_fix(SunFix(20.0, 0.0))
     assert contact.bearing_s == pytest.approx(
         fsw.agent._frame.to_s((-b[0], b[1], -b[2])), abs=1e-6)
+
+
+def test_a_flash_sixteen_records_after_the_last_one_is_not_a_repeat() -> None:
+    # Records without flashes between: the next flash has the last one's (Counter,
+    # FlashIndex) again, and is a new flash of a new record (its header says so).
+    sail, codec = Sail(), Codec(dbc_path())
+    statuses = []
+    for record in range(17):
+        header = sail.frame("SUN_FlashFrame", FlashCount=int(record in (0, 16)),
+                            FrameTime_us=record * 50_000, Exposure_us=2000)
+        statuses.append(codec.decode(header).status)
+        if record in (0, 16):
+            c = sail.counter["SUN_FlashFrame"]
+            flash = sail.frame("SUN_Flash", counter=c, FlashIndex=0, Alpha_deg=1.0,
+                               Beta_deg=0.0, Irradiance_dBWm2=-90.0)
+            statuses.append(codec.decode(flash).status)
+    assert set(statuses) == {RxStatus.OK} and codec.e2e_errors == 0
+    again = codec.decode(flash)  # the very same flash once more is a repeat
+    assert again.status is RxStatus.REPEAT
