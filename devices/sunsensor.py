@@ -68,6 +68,7 @@ class SunSensorDevice(DeviceNode):
         self.datasheet = datasheet if datasheet is not None else SunSensorDatasheet()
         self.records = 0
         self.last_status = ""
+        self.last_spot_px = 0  # pixels of the last spot found (SUN_Status.SpotPixels)
         self.mode = SunMode.SUN
         self.frame_rate_hz = 10
         self.flash_min_snr_db = 10.0
@@ -85,6 +86,7 @@ class SunSensorDevice(DeviceNode):
         was_flashing = self.boot_sim_ns is not None and self.mode == SunMode.SUN_AND_FLASH
         super().boot(sim_ns)
         self.mode, self.frame_rate_hz, self.flash_min_snr_db = SunMode.SUN, 10, 10.0
+        self.last_spot_px = 0
         if was_flashing:
             self._flash_effect(sim_ns)
 
@@ -130,6 +132,7 @@ class SunSensorDevice(DeviceNode):
         if self.state in (NodeState.OPERATIONAL, NodeState.SAFE) and self.mode != SunMode.STANDBY:
             m = process_frame(image, roi_x0, roi_y0, self.datasheet, exposure_s=exposure_ns / NS)
             self.last_status = m.reason
+            self.last_spot_px = m.spot_px
             valid = m.valid
             snr_db = 10.0 * math.log10(m.snr) if m.snr > 0 and math.isfinite(m.snr) else 0.0
             angles = self.encode(
@@ -153,7 +156,8 @@ class SunSensorDevice(DeviceNode):
             self.records += 1
         status = self.encode("SUN_Status", Mode=int(self.mode), AckCounter=self.ack_counter,
                              AckResult=int(self.ack_result), FrameRate_Hz=self.frame_rate_hz,
-                             FlashMinSnr_dB=self.flash_min_snr_db)
+                             FlashMinSnr_dB=self.flash_min_snr_db,
+                             SpotPixels=min(65535, self.last_spot_px))
         out += [Out(self.heartbeat(sim_ns), sim_ns + HEARTBEAT_OFFSET_NS),
                 Out(status, sim_ns + STATUS_OFFSET_NS)]
         return out

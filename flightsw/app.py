@@ -101,6 +101,7 @@ from flightsw.firefly import (
     MsgType,
     Received,
 )
+from flightsw.health import HealthMonitor
 from flightsw.icd import Codec, Rx
 from flightsw.plausibility import Plausibility
 
@@ -250,6 +251,8 @@ class FlightSoftware:
         self.hb = HeartbeatMonitor()
         self.act = ActuatorDriver()
         self.plausibility = Plausibility() if config.plausibility else None
+        self.health = HealthMonitor()
+        self.reconfigured = 0  # configuration commands sent again to a restarted device
         # Bulk data (flightsw.bulk): the worker's survey log (one 20-byte line per sun
         # record: sail ns, α, β, irradiance) goes to the messenger through the shutters.
         self.survey = bytearray()
@@ -451,21 +454,25 @@ class FlightSoftware:
             *self._agent_report(),
         ]
 
-    def _boot_commands(self) -> list[can.Message]:
-        """What the configuration asks for once the sail's clock is known."""
+    def _boot_commands(self, device: str | None = None) -> list[can.Message]:
+        """What the configuration asks for once the sail's clock is known; with ``device``
+        (its heartbeat's name) only that device's part, for a device that restarted."""
         out = []
-        if self.config.read_flashes or self.config.firefly:
+        if (self.config.read_flashes or self.config.firefly) and device in (
+                None, "SUN_Heartbeat"):
             out.append(self.codec.encode("SUN_ConfigCmd", Mode=2,
                                          FrameRate_Hz=self.config.firefly_frame_rate_hz,
                                          FlashMinSnr_dB=10.0))
-        if self.config.stereo_track:
+        if self.config.stereo_track and device in (None, "STR_Heartbeat"):
             c = self.config
             out.append(self.codec.encode("STR_BoardCmd", BoardAngle_deg=c.stereo_board_deg,
                                          BoardLength_m=c.stereo_board_m))
             out.append(self.codec.encode("STR_CameraCmd", Mode=2, PanA_deg=0.0, PanB_deg=0.0))
-        if self.config.led_beacon:
+        if self.config.led_beacon and device in (None, "LED_Heartbeat"):
             out.append(self.codec.encode("LED_Cmd", Mode=1, Pattern=0xFF, Intensity_pct=100.0,
                                          Duration_us=0))
+        if device is not None:
+            return out  # a transfer in flight is the bulk protocol's own to recover
         if self.bulk_rx is not None:
             name, sig = self.bulk_rx.start_command()
             out.append(self.codec.encode(name, **sig))
@@ -523,7 +530,8 @@ class FlightSoftware:
         state = {Mode.SAFE: 2, Mode.BOOT: 0}.get(self.mode, 1)
         return [self.codec.encode("FSW_Heartbeat", NodeId=1, State=state,
                                   Uptime_s=(now - self.boot_ns) // NS, CanTec=0,
-                                  E2eErrorCount=min(255, self.codec.e2e_errors))]
+                                  E2eErrorCount=min(255, self.codec.e2e_errors)),
+                self.codec.encode("FSW_Health", **self.health.report(now))]
 
     # -- the firefly link ------------------------------------------------------------------
     def _in_view(self, now: int | None) -> int:
@@ -654,13 +662,27 @@ class FlightSoftware:
     # -- input ---------------------------------------------------------------------------
     def on_frame(self, msg: can.Message) -> list[can.Message]:
         """Consume one received frame; return the frames to send in answer."""
-        if msg.is_error_frame or msg.is_remote_frame:
+        if msg.is_error_frame:
+            self.health.on_error_frame(self.clock.sail_time_ns)
+            return []
+        if msg.is_remote_frame:
             return []
         rx = self.codec.decode(msg)
+        self.health.on_e2e_errors(self.codec.e2e_errors, self.clock.sail_time_ns)
         if not rx.ok:
             return []
         now = self.clock.sail_time_ns
         out: list[can.Message] = []
+        if rx.name == "SUN_Status":
+            self.health.on_spot(int(rx.signals["SpotPixels"]), now)
+        elif rx.name.endswith("_Heartbeat") and self.health.on_heartbeat(
+                rx.name, int(rx.signals["Uptime_s"]), now):
+            # A device restarted: its Counters start again from 0, and its configuration
+            # is back to power-on; tell it again what this flight asks of it.
+            self.codec.forget_counters()
+            again = self._boot_commands(rx.name) if self.boot_ns is not None else []
+            self.reconfigured += len(again)
+            out += again
         if self.bulk_tx is not None or self.bulk_rx is not None:
             out += self._on_bulk(rx, msg, now)
         if self.clock.on_rx(rx):
@@ -701,6 +723,7 @@ class FlightSoftware:
                 out += self._poll(now)
         record = self.sun.on_rx(rx, now)
         if record is not None:
+            self.health.on_sun_record(record.exposure_ns, now)
             if self.plausibility is not None:
                 self.plausibility.on_record(record)
             return out + self._step(record)
@@ -737,7 +760,10 @@ def run(config: Config, bus: can.BusABC, stop: list[bool]) -> None:
     p = fsw.plausibility
     stats: dict[str, Any] = {"incomplete_sun_records": fsw.sun.incomplete_records,
                              "hold_commands": fsw.hold_commands,
-                             "plausibility_alarms": dict(p.alarms) if p else None}
+                             "plausibility_alarms": dict(p.alarms) if p else None,
+                             "error_frames_seen": fsw.health.error_frames,
+                             "device_resets_seen": fsw.health.device_resets,
+                             "reconfigured": fsw.reconfigured}
     if fsw.bulk_tx is not None:
         stats["bulk_sent"] = {"phase": fsw.bulk_tx.phase.value, "bytes": len(fsw.bulk_tx.data),
                               "crc32": fsw.bulk_tx.crc32(), "failure": fsw.bulk_tx.failure}

@@ -22,8 +22,9 @@ A check that fires makes the sensor (or the actuator) *implausible* for ``hold_r
 records after its last evidence; the flight software treats that like a lost device (SAFE)
 and trusts it again afterwards. What stays unseen, and why: a constant bias or a wrong
 scale once it has appeared (one sensor has nothing to compare against: only its onset and
-its end are seen), a turning fault while nothing turns, a drift of the sail's own clock
-(its only time), and image faults that leave the centroid where it was.
+its end are seen), a turning fault while nothing turns, a drift of the sail's own clock,
+and image faults that leave the centroid where it was (flightsw.health tells the last two:
+the beacon against the sensor's stamps, the spot's size).
 """
 
 from __future__ import annotations

@@ -60,14 +60,14 @@ def test_flight_software_holds_theta_and_the_run_folder_is_complete(hil_bench) -
     assert summary["malformed_payloads"] == 0
     assert all(p.get("malformed_payloads") == 0 for p in summary["processes"]
                if p["role"] in ("world", "device"))
-    assert summary["buses"]["sail0"]["frames"] == 160 * 12
+    assert summary["buses"]["sail0"]["frames"] == 160 * 13  # the ICD's 13 frames a second
     errs = summary["estimate_errors"]["sail0"]
     assert errs["theta_deg"]["rms"] < 0.01 and errs["sun_distance_au"]["rms"] < 5e-3
     rows = (out / "telemetry.csv").read_text().splitlines()
     assert len(rows) == 1 + 160 * 2  # one row per body per tick
     # The candump log reads back with python-can and decodes with the DBC.
     log = list(can.LogReader(str(out / "can" / "sail0.log")))
-    assert len(log) == 160 * 12
+    assert len(log) == 160 * 13
     dec = subprocess.run([sys.executable, "-m", "cantools", "decode",
                           str(ROOT / "devices" / "ants_sail.dbc")],
                          input=(out / "can" / "sail0.log").read_text(), capture_output=True,

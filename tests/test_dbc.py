@@ -198,7 +198,7 @@ def test_one_sender_and_known_receivers() -> None:
         assert set(m.receivers) <= nodes - set(m.senders), m.name
         # Only the flight computer's housekeeping may have no receiver on the bus.
         assert m.receivers or m.name in ("FSW_Estimates", "FSW_Link", "FSW_Agent",
-                                         "FSW_Ranging"), m.name
+                                         "FSW_Ranging", "FSW_Health"), m.name
         if group(m) == "COMMAND":
             assert m.senders == ["FSW"], m.name
 

@@ -123,7 +123,7 @@ def test_one_command_per_sun_record_and_estimates_reported() -> None:
     fsw, sail = make(theta=-35.3), Sail()
     out = second(sail, fsw, 1000, alpha=30.0)  # θ = −30°: needs CW to reach −35.3
     ids = sorted(m.arbitration_id for m in out)
-    assert ids == [0x0B0, 0x410, 0x701]  # turn command, estimates, heartbeat
+    assert ids == [0x0B0, 0x410, 0x414, 0x701]  # turn command, estimates, health, heartbeat
     assert turn_of(out) is Turn.CW
     est = Codec(dbc_path()).decode(next(m for m in out if m.arbitration_id == 0x410))
     assert est.signals["ThetaEst_deg"] == pytest.approx(-30.0, abs=0.005)
@@ -683,6 +683,33 @@ def test_a_hello_seen_by_the_back_head_is_one_frame_with_the_front_and_flips_the
     b = sun_body_from_fix(SunFix(20.0, 0.0))
     assert contact.bearing_s == pytest.approx(
         fsw.agent._frame.to_s((-b[0], b[1], -b[2])), abs=1e-6)
+
+
+def test_a_restarted_sun_sensor_is_told_its_configuration_again() -> None:
+    # The sensor's power-on mode is SUN; a flash-reading flight asked for SUN_AND_FLASH at
+    # boot, and must ask again when the sensor restarts (its uptime goes back), once.
+    fsw = FlightSoftware(Config(dbc=str(dbc_path()), behaviour="hold-theta",
+                                read_flashes=True))
+    sail = Sail()
+
+    def config_cmds(out: list[can.Message]) -> list[dict[str, Any]]:
+        codec = Codec(dbc_path())
+        return [codec.decode(m).signals for m in out if m.arbitration_id == 0x0C0]
+
+    boot = feed(fsw, sail.beacon(1 * NS))
+    assert [c["Mode"] for c in config_cmds(boot)] == [2]
+    out: list[can.Message] = []
+    for s, uptime in [(2, 1), (3, 2), (4, 3), (5, 0), (6, 1)]:  # restarted at 5 s
+        out += feed(fsw, sail.beacon(s * NS))
+        out += feed(fsw, [sail.frame("SUN_Heartbeat", counter=0, NodeId=4, State=1,
+                                     Uptime_s=uptime, CanTec=0, E2eErrorCount=0)])
+    again = config_cmds(out)
+    assert [c["Mode"] for c in again] == [2] and fsw.reconfigured == 1
+    assert fsw.health.device_resets == 1 and fsw.health.last_reset_node == 4
+    health = [Codec(dbc_path()).decode(m).signals for m in out if m.arbitration_id == 0x414]
+    # FSW_Health goes out at each second's beacon, before that second's heartbeats
+    assert [int(h["DeviceResets"]) for h in health] == [0, 0, 0, 0, 1]
+    assert int(health[-1]["Flags"]) == 4 and int(health[-1]["LastResetNode"]) == 4
 
 
 def test_a_flash_sixteen_records_after_the_last_one_is_not_a_repeat() -> None:

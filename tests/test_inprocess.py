@@ -73,8 +73,9 @@ def test_sail_falls_behind_the_ball(bench: InProcessBench) -> None:
 def test_bus_traffic_per_second_is_the_icds(bench: InProcessBench) -> None:
     log = bench.buses[0].log
     ids = [m.arbitration_id for m in log if 100.0 <= m.timestamp < 200.0]
-    # Per second: beacon pair, sun record, turn command, estimates, 4 heartbeats, 2 status.
-    assert len(ids) == 100 * 12
+    # Per second: beacon pair, sun record, turn command, estimates, health, 4 heartbeats,
+    # 2 status.
+    assert len(ids) == 100 * 13
     assert bench.fsw[0].codec.e2e_errors == 0 and bench.fsw[0].codec.lost_frames == 0
 
 

@@ -271,7 +271,7 @@ def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_live_mcap_has_every_frame_of_the_candump_log(recorded_run: Path) -> None:
     counts = read_counts(recorded_run / "run.mcap")
     log = _lines(recorded_run / "can" / "sail0.log")
-    assert counts["/can/sail0"] == len(log) == DURATION_S * 12  # 12 frames per second
+    assert counts["/can/sail0"] == len(log) == DURATION_S * 13  # 13 frames per second
     frames = [m for _, _, m in iter_messages(recorded_run / "run.mcap", ["/can/sail0"])]
     # Frame by frame the same as the log, and the sender as the bus announced it.
     for line, f in zip(log, frames, strict=True):

@@ -23,7 +23,7 @@ from hil.replay import RecordedFrame, ReplayResult, _feed, replay, replay_main
 ROOT = Path(__file__).resolve().parent.parent
 SINGLE = ROOT / "scenarios" / "single-sail.toml"
 DURATION_S = 12
-FSW_IDS = ("0B0", "410", "701")  # what this flight software sends (ICD: sender FSW)
+FSW_IDS = ("0B0", "410", "414", "701")  # what this flight software sends (sender FSW)
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,8 @@ def test_an_unchanged_flight_software_answers_exactly_as_recorded(
         run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     log = _log(run_dir)
     fsw_lines = sum(ident in FSW_IDS for _, ident, _ in log)
-    assert fsw_lines == DURATION_S * 3  # one heartbeat, turn command, estimates a second
+    # a heartbeat, a turn command, the estimates and the health each second
+    assert fsw_lines == DURATION_S * 4
     report = tmp_path / "result.json"
     status = replay_main([str(run_dir), "--sail", "0", "--out", str(tmp_path / "r"),
                           "--json", str(report)])
