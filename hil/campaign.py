@@ -6,9 +6,13 @@ reference. From each run folder the campaign reads the flight software's mode ch
 (``mode`` events, from its FSW_Estimates frames), the bus frame counts and the telemetry,
 and writes one row per fault to ``campaign.csv`` and ``campaign.md``:
 
-- *detected*: the mode left the one it had when the fault began, before the run ended;
+- *detected*: the mode left the one it had when the fault began, or the flight software
+  raised a health flag (FSW_Health: ``health`` events; flightsw.health) that it had not
+  raised then, before the run ended — whichever came first;
 - *detection_s*: how long after the fault began (simulated seconds);
-- *recovered*: detected, and back in the mode it had before by the end of the run;
+- *health*: the flags raised (a fault that is tolerated is told there, with no mode change);
+- *recovered*: detected, and back in the mode it had before, with the health flags it had
+  before, by the end of the run;
 - *frames_lost*: the reference run's frames on the sail's bus minus this run's (negative:
   the fault added frames — duplicates, babble, retransmissions);
 - *ticks_lost*: world frames missing from ``telemetry.csv`` (target: 0 whatever the fault).
@@ -42,6 +46,7 @@ class Row:
     detection_s: float | None
     mode_before: str
     mode_during: str
+    health: str
     recovered: bool | None
     frames_lost: int
     ticks_lost: int
@@ -69,18 +74,32 @@ def with_fault(sc: Scenario, table: dict[str, Any] | None) -> Scenario:
 def _analyse(run_dir: Path, sail: str, start_s: float, frame_ns: int, duration_s: float
              ) -> dict[str, Any]:
     modes: list[tuple[float, str]] = []
+    health: list[tuple[float, int, list[str]]] = []
     for line in (run_dir / "events.jsonl").read_text().splitlines():
         try:
             ev = json.loads(line)
         except json.JSONDecodeError:
             continue
-        if ev.get("event") == "mode" and ev.get("sail") == sail:
+        if ev.get("sail") != sail:
+            continue
+        if ev.get("event") == "mode":
             modes.append((ev["sim_time_ns"] / NS, ev["mode_name"]))
+        elif ev.get("event") == "health":
+            health.append((ev["sim_time_ns"] / NS, int(ev["flags"]), list(ev["flag_names"])))
     before = [m for t, m in modes if t < start_s]
     mode_before = before[-1] if before else "BOOT"
     after = [(t, m) for t, m in modes if t >= start_s]
     change = next(((t, m) for t, m in after if m != mode_before), None)
     final = modes[-1][1] if modes else "BOOT"
+    flags_before = next((f for t, f, _ in reversed(health) if t < start_s), 0)
+    raised = [(t, f, names) for t, f, names in health if t >= start_s and f & ~flags_before]
+    names = sorted({n for _, _, ns in raised for n in ns})
+    flags_final = health[-1][1] if health else 0
+    times = [t for t, _, _ in raised[:1]] + ([change[0]] if change is not None else [])
+    first = min(times, default=None)
+    detected = first is not None
+    recovered = None if not detected else (
+        (change is None or final == mode_before) and (not raised or flags_final == flags_before))
     ticks: set[str] = set()
     tele = run_dir / "telemetry.csv"
     if tele.exists():
@@ -88,10 +107,10 @@ def _analyse(run_dir: Path, sail: str, start_s: float, frame_ns: int, duration_s
             ticks = {r["sim_time_ns"] for r in csv.DictReader(fh)}
     summary = json.loads((run_dir / "summary.json").read_text())
     expected = -(-round(duration_s * NS) // frame_ns)
-    return {"mode_before": mode_before, "detected": change is not None,
-            "detection_s": None if change is None else round(change[0] - start_s, 3),
+    return {"mode_before": mode_before, "detected": detected,
+            "detection_s": None if first is None else round(first - start_s, 3),
             "mode_during": change[1] if change else mode_before,
-            "recovered": None if change is None else final == mode_before,
+            "health": ", ".join(names), "recovered": recovered,
             "frames": int(summary["buses"].get(sail, {}).get("frames") or 0),
             "ticks_lost": expected - len(ticks), "outcome": summary["outcome"],
             "missed_deadlines": int(summary.get("missed_deadlines") or 0)}
@@ -132,7 +151,9 @@ def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
         rows.append(_one(base, e, out, sail["name"], start_s, fault_s, duration_s, frame_ns,
                          ref))
         r = rows[-1]
-        det = f"detected after {r.detection_s:.3f} s ({r.mode_during})" if r.detected \
+        how = ", ".join(x for x in (r.mode_during if r.mode_during != r.mode_before else "",
+                                    r.health) if x)
+        det = f"detected after {r.detection_s:.3f} s ({how})" if r.detected \
             else "not detected"
         rec = {True: "recovered", False: "NOT recovered", None: ""}[r.recovered]
         log.write(f"[{i:2d}/{len(entries)}] {e.name:<18} {r.outcome:<8} {det}; {rec} "
@@ -154,7 +175,7 @@ def _one(base: Scenario, e: CatalogueEntry, out: Path, sail: str, start_s: float
     Run(sc, run_dir, progress=_Quiet()).execute()
     a = _analyse(run_dir, sail, start_s, frame_ns, duration_s)
     return Row(e.name, e.table["kind"], a["outcome"], a["detected"], a["detection_s"],
-               a["mode_before"], a["mode_during"], a["recovered"],
+               a["mode_before"], a["mode_during"], a["health"], a["recovered"],
                ref["frames"] - a["frames"], a["ticks_lost"], a["missed_deadlines"],
                round(time.monotonic() - w0, 1))
 
@@ -167,13 +188,13 @@ def write_tables(out: Path, rows: list[Row]) -> None:
         w.writeheader()
         for r in rows:
             w.writerow(asdict(r))
-    lines = ["| fault | detected | detection (sim s) | mode | recovered | frames lost | "
-             "ticks lost | run |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| fault | detected | detection (sim s) | mode | health | recovered | "
+             "frames lost | ticks lost | run |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r.fault} | {'yes' if r.detected else 'no'} | "
             f"{'' if r.detection_s is None else f'{r.detection_s:.3f}'} | "
-            f"{r.mode_before} → {r.mode_during} | "
+            f"{r.mode_before} → {r.mode_during} | {r.health or '—'} | "
             f"{'—' if r.recovered is None else ('yes' if r.recovered else 'no')} | "
             f"{r.frames_lost} | {r.ticks_lost} | {r.outcome} |")
     (out / "campaign.md").write_text("\n".join(lines) + "\n")

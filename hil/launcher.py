@@ -189,6 +189,8 @@ class Launcher:
                "--data-bitrate", str(self.sc.data["bus"]["data_bitrate"]),
                "--seed", str(r["seed"]), "--frame-ms", str(r["frame_ms"]),
                "--quantum-us", str(self.sc.data["bus"]["lockstep_quantum_us"])]
+        if self.sc.data["bus"]["berr_reporting"]:
+            cmd.append("--berr-reporting")
         from hil.faults import BusFault, from_scenario
 
         bus_faults = [f.table() for f in from_scenario(self.sc) if isinstance(f, BusFault)]
@@ -583,6 +585,7 @@ class Run(Launcher):
         self.tick_ns = -1
         self.session: Any = None
         self.modes: dict[str, int] = {}
+        self.health_flags: dict[str, int] = {}  # the last FSW_Health.Flags per sail
         self.agent_tally: dict[str, dict[str, Any]] = {}  # FSW_Agent per sail (behaviour agent)
         self.restart_count = 0
         self._wake: threading.Condition | None = None
@@ -887,6 +890,8 @@ class Run(Launcher):
                 self._on_estimates(channel, msg)
             elif msg.arbitration_id == 0x412 and not msg.is_error_frame:
                 self._on_agent(channel, msg)
+            elif msg.arbitration_id == 0x414 and not msg.is_error_frame:
+                self._on_health(channel, msg)
             for fn in self.can_listeners:
                 fn(channel, msg)
         self._last_seq[channel] = last
@@ -923,6 +928,29 @@ class Run(Launcher):
                         del self.pending_estimates[k]
                 return
             self._match_estimates(truth, channel, sig)
+
+    def _on_health(self, channel: str, msg: Any) -> None:
+        # The flight software's FSW_Health: an event each time its flags change.
+        try:
+            decoded = self._fsw_health.decode(bytes(msg.data), decode_choices=False)
+        except Exception:
+            return
+        if not isinstance(decoded, dict):
+            return
+        sig: dict[str, Any] = decoded
+        flags = int(sig["Flags"])
+        if self.health_flags.get(channel, 0) == flags:
+            return
+        from flightsw.health import HealthFlag
+
+        self.health_flags[channel] = flags
+        self.events("health", sail=channel, flags=flags,
+                    flag_names=[f.name for f in HealthFlag if f and flags & f],
+                    error_frames=int(sig["ErrorFrames"]), e2e_errors=int(sig["E2eErrors"]),
+                    device_resets=int(sig["DeviceResets"]),
+                    last_reset_node=int(sig["LastResetNode"]),
+                    spot_ratio=float(sig["SpotRatio"]),
+                    sim_time_ns=round(msg.timestamp * 1e9))
 
     def _on_agent(self, channel: str, msg: Any) -> None:
         # The Sail Agent's step report: which layer won and in which state, tallied per sail.
@@ -993,6 +1021,7 @@ class Run(Launcher):
         self._last_seq: dict[str, int] = {}
         self._fsw_estimates = load_database().get_message_by_name("FSW_Estimates")
         self._fsw_agent = load_database().get_message_by_name("FSW_Agent")
+        self._fsw_health = load_database().get_message_by_name("FSW_Health")
         self._fsw_ranging = load_database().get_message_by_name("FSW_Ranging")
         self._ball_names = [b["name"] for b in balls[:1]]
         self._au_m = get_constants(self.sc.data["run"]["constants"]).au_m

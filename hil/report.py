@@ -17,8 +17,8 @@ What each plot reads:
 - bus load: every logged frame's exact bit count (``hil.vcan.bits``) at the scenario's bit
   rates, per second of bus time, beside the arbiter's own figure from ``summary.json``;
 - faults: the scenario's ``[[fault]]`` windows, the arbiter's fault log, and as detection
-  and recovery marks the devices' EMCY frames, the flight software's SAFE mode, error
-  frames and process deaths (``events.jsonl``).
+  and recovery marks the devices' EMCY frames, the flight software's SAFE mode and its
+  FSW_Health flags, error frames and process deaths (``events.jsonl``).
 
 Errors: a missing or unreadable input raises :class:`ReportError`, whose message names the
 file and what is wrong with it (``hil report`` exits 2 on it).
@@ -48,6 +48,7 @@ __all__ = ["CanFrame", "ReportError", "RunData", "build_report", "load_run"]
 NS_PER_S = 1_000_000_000
 TURN_NAMES = ("NONE", "CC", "CW", "UP", "DOWN")
 ID_FSW_ESTIMATES = 0x410
+ID_FSW_HEALTH = 0x414
 ID_LED_CMD = 0x0D0
 ID_SUN_FLASH = 0x243
 ID_SUN_BACK_FLASH = 0x245  # the sun sensor's back head, where it has one
@@ -530,6 +531,7 @@ def fault_timeline(rd: RunData) -> tuple[list[tuple[str, float, float, str]], li
     decode = _decoder()
     for bus, frames in rd.frames.items():
         safe = False
+        flags = 0
         for f in frames:
             if f.is_error:
                 marks.append(Mark(f.t_ns / NS_PER_S, bus, "error_frame", "error frame"))
@@ -546,6 +548,15 @@ def fault_timeline(rd: RunData) -> tuple[list[tuple[str, float, float, str]], li
                     safe = not safe
                     marks.append(Mark(f.t_ns / NS_PER_S, bus, "detected" if safe else
                                       "recovered", "FSW SAFE" if safe else "FSW leaves SAFE"))
+            elif f.arbitration_id == ID_FSW_HEALTH:
+                d = decode(f.arbitration_id, f.data)
+                now = int(d.get("Flags", 0)) if d is not None else flags
+                if now & ~flags:
+                    marks.append(Mark(f.t_ns / NS_PER_S, bus, "detected",
+                                      f"FSW health 0x{now:02X}"))
+                elif flags and not now:
+                    marks.append(Mark(f.t_ns / NS_PER_S, bus, "recovered", "FSW health clear"))
+                flags = now
     for ev in rd.events:
         kind = str(ev.get("event"))
         if "sim_time_ns" not in ev or kind in ("run_start",):
@@ -968,8 +979,9 @@ class _Plotter:
         return Figure(self.save(fig, "faults.png"), "Fault timeline",
                       "Shaded: the scenario's [[fault]] windows; |: each fire in the arbiter's "
                       "fault log; ▼ detected (a device EMCY with an error code, the flight "
-                      "software entering SAFE, fault events); ▲ recovered (EMCY NO_ERROR, "
-                      "leaving SAFE); × error frames on the wire; process deaths."), any_fault
+                      "software entering SAFE or raising a health flag, fault events); ▲ "
+                      "recovered (EMCY NO_ERROR, leaving SAFE, health flags clear); × error "
+                      "frames on the wire; process deaths."), any_fault
 
     def groups(self) -> Figure:
         rd, plt = self.rd, self.plt

@@ -12,7 +12,7 @@ Sections::
 
     [run]          name, duration_s, seed, time_mode (lockstep | realtime), realtime_factor,
                    frame_ms, deadline_ms, constants, integrator
-    [bus]          bitrate, data_bitrate
+    [bus]          bitrate, data_bitrate, lockstep_quantum_us, berr_reporting
     [[ball]]       name, r_au, phase_deg, radius_m, geometric_albedo
     [[sail]]       name, r_au, phase_deg, theta_deg, turn_step_deg, reflectivity,
                    clock_offset_s, clock_drift_ppm, devices = [...],
@@ -294,6 +294,9 @@ SCHEMA: dict[str, Any] = {
         "lockstep_quantum_us": _f(int, 1000, 1, 1_000_000,
                                   unit="µs of bus time per lockstep round: an answer enters "
                                        "the bus at most this late"),
+        # an error frame to every node per bus error, as SocketCAN's berr-reporting: the
+        # flight software counts them (FSW_Health BUS_ERRORS)
+        "berr_reporting": Field(bool, True),
     },
     "swarm": SWARM_SCHEMA,
     "sail": [SAIL_SCHEMA],

@@ -39,3 +39,27 @@ def test_campaign_refuses_an_unknown_fault(tmp_path: Path,
     assert hil_main(["campaign", "scenarios/single-sail.toml", "--faults", "melt",
                      "--out", str(tmp_path / "c")]) == 1
     assert "unknown fault 'melt'" in capsys.readouterr().err
+
+
+def test_tolerated_faults_are_told_in_fsw_health_without_a_mode_change(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Each of these leaves the sun record flowing and right, so the mode stays HOLD; the
+    # flight software tells each by its own evidence in FSW_Health (flightsw.health), and
+    # clears it once the fault has cleared (TIME_SKEW last: its window of ten beacons, then
+    # the 3-s hold, so by 33 s).
+    out = tmp_path / "camp"
+    faults = {"corrupt": "BUS_ERRORS", "duplicate": "E2E_ERRORS", "blur": "SPOT_DEGRADED",
+              "clock_drift": "TIME_SKEW", "restart-sunsensor": "DEVICE_RESET"}
+    status = hil_main(["campaign", "scenarios/single-sail.toml", "--faults", ",".join(faults),
+                       "--out", str(out), "--set", "sail.0.theta_deg=-20",
+                       "--start-s", "12", "--fault-s", "8", "--duration-s", "36"])
+    assert status == 0, capsys.readouterr().err
+    rows = {r["fault"]: r for r in csv.DictReader((out / "campaign.csv").open())}
+    for fault, flag in faults.items():
+        r = rows[fault]
+        assert r["detected"] == "True" and r["health"] == flag, r
+        assert r["mode_before"] == r["mode_during"] == "HOLD", r
+        # FSW_Health each second: the first one after the evidence (a restart shows at the
+        # sensor's next heartbeat, one more second)
+        assert 0.0 < float(r["detection_s"]) <= 3.0, r
+        assert r["recovered"] == "True" and r["ticks_lost"] == "0", r
