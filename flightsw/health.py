@@ -4,7 +4,7 @@ Some faults leave the data flowing and right, yet a flight computer must notice 
 bus retransmits a corrupted frame (the data arrives, but error frames go by), a frame comes
 twice (its rolling counter repeats), a device restarts between two of its cycles (its
 heartbeat's uptime goes back, and it has forgotten its configuration), or the sun spot
-swells to twice its size (a defocus or a smear: the centroid stays, the margin is gone), or
+swells by half or more (a defocus or a smear: the centroid stays, the margin is gone), or
 the sail clock changes its rate or steps (the beacon's time leaves the sun sensor's stamps).
 
 :class:`HealthMonitor` watches for each and reports it as a flag in FSW_Health, once a
