@@ -896,17 +896,21 @@ class Run(Launcher):
                 fn(channel, msg)
         self._last_seq[channel] = last
 
+    @staticmethod
+    def _signals(message: Any, msg: Any, choices: bool = False) -> dict[str, Any] | None:
+        # A flight-software frame's signals by the DBC; None for one that does not decode.
+        try:
+            decoded = message.decode(bytes(msg.data), decode_choices=choices)
+        except Exception:
+            return None
+        return decoded if isinstance(decoded, dict) else None
+
     def _on_estimates(self, channel: str, msg: Any) -> None:
         # The flight software's own estimates, compared with the truth of that frame.
         ranging = msg.arbitration_id == 0x413
-        try:
-            decoded = (self._fsw_ranging if ranging else self._fsw_estimates).decode(
-                bytes(msg.data), decode_choices=False)
-        except Exception:
+        sig = self._signals(self._fsw_ranging if ranging else self._fsw_estimates, msg)
+        if sig is None:
             return
-        if not isinstance(decoded, dict):
-            return
-        sig: dict[str, Any] = decoded
         mode = -1 if ranging else int(sig["Mode"])
         if not ranging and self.modes.get(channel) != mode:
             from flightsw.behaviours import Mode
@@ -931,13 +935,9 @@ class Run(Launcher):
 
     def _on_health(self, channel: str, msg: Any) -> None:
         # The flight software's FSW_Health: an event each time its flags change.
-        try:
-            decoded = self._fsw_health.decode(bytes(msg.data), decode_choices=False)
-        except Exception:
+        sig = self._signals(self._fsw_health, msg)
+        if sig is None:
             return
-        if not isinstance(decoded, dict):
-            return
-        sig: dict[str, Any] = decoded
         flags = int(sig["Flags"])
         if self.health_flags.get(channel, 0) == flags:
             return
@@ -954,11 +954,8 @@ class Run(Launcher):
 
     def _on_agent(self, channel: str, msg: Any) -> None:
         # The Sail Agent's step report: which layer won and in which state, tallied per sail.
-        try:
-            sig = self._fsw_agent.decode(bytes(msg.data), decode_choices=True)
-        except Exception:
-            return
-        if not isinstance(sig, dict):
+        sig = self._signals(self._fsw_agent, msg, choices=True)
+        if sig is None:
             return
         tally = self.agent_tally.setdefault(channel, {"steps": 0, "turnings": 0, "layers": {},
                                                       "states": {}})
