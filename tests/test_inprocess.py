@@ -8,7 +8,11 @@ deterministic.
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
@@ -168,3 +172,31 @@ def test_firefly_link_at_20_hz_loses_no_frame_and_halves_the_symbol() -> None:
         assert heard == {1, 2, 3} - {i + 1}, (i, heard)
         for _, r in fsw.link_rx:
             assert r.symbol_ns == pytest.approx(150e6, rel=200e-6)
+
+
+@pytest.mark.system
+def test_the_real_bench_carries_the_same_frames_one_quantum_per_answer_later(
+        tmp_path: Path) -> None:
+    # The same scenario on the real bench (every process, zenoh, the arbiter's lockstep):
+    # every frame the same and in the same order as in process. Only the time of answers
+    # differs: in process a node answers the instant a frame ends, on the bench its answer
+    # enters the wire at the next lockstep quantum (bus.lockstep_quantum_us), once per link
+    # of a chain (beacon → follow-up → the flight software's heartbeat: two).
+    overrides = ["run.duration_s=40", "sail.0.theta_deg=-20"]
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "hil", "run", SCENARIO, "--no-report",
+                           "--out", str(out), *(f"--set={o}" for o in overrides)],
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    sc = load(SCENARIO, overrides)
+    b = InProcessBench(sc)
+    b.run()
+    here = [m for m in b.buses[0].log if not m.is_error_frame]
+    there = list(can.LogReader(str(out / "can" / "sail0.log")))
+    assert [(m.arbitration_id, bytes(m.data)) for m in here] == \
+           [(m.arbitration_id, bytes(m.data)) for m in there]
+    quantum_ns = int(sc.data["bus"]["lockstep_quantum_us"]) * 1000
+    late = [round(t.timestamp * 1e9) - round(h.timestamp * 1e9)
+            for h, t in zip(here, there, strict=True)]
+    assert min(late) >= 0 and max(late) <= 2 * quantum_ns
+    assert sum(x > 0 for x in late) > len(late) // 4  # the answers: the difference is real
