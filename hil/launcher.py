@@ -285,16 +285,20 @@ class ErrorStats:
                 "rms": math.sqrt(self.sum_sq / self.n), "max_abs": self.max_abs}
 
 
-def process_rss_kib(pid: int) -> int | None:
-    """Resident memory of a process (KiB, VmRSS of /proc/<pid>/status); None if gone."""
+def process_rss_kib(pid: int) -> tuple[int, int] | None:
+    """Resident memory of a process and the shared memory in it (KiB, VmRSS and RssShmem
+    of /proc/<pid>/status); None if gone."""
+    rss = shmem = None
     try:
         with open(f"/proc/{pid}/status") as f:
             for line in f:
                 if line.startswith("VmRSS:"):
-                    return int(line.split()[1])
+                    rss = int(line.split()[1])
+                elif line.startswith("RssShmem:"):
+                    shmem = int(line.split()[1])
     except (OSError, ValueError, IndexError):
         return None
-    return None
+    return None if rss is None else (rss, shmem or 0)
 
 
 def _process_stats(log: Path) -> dict[str, Any]:
@@ -1253,13 +1257,14 @@ class Run(Launcher):
         self._memory_next = now + MEMORY_PERIOD_S
         if self._memory_file is None:
             self._memory_file = (self.out / "memory.csv").open("w", newline="")
-            self._memory_file.write("wall_s,sim_time_ns,process,rss_kib\n")
+            self._memory_file.write("wall_s,sim_time_ns,process,rss_kib,shmem_kib\n")
         wall = now - (self.run_wall_start or self.wall_start)
         for name, pid in sorted(self._pids().items()):
-            kib = process_rss_kib(pid)
-            if kib is None:
+            got = process_rss_kib(pid)
+            if got is None:
                 continue
-            self._memory_file.write(f"{wall:.1f},{sim_ns},{name},{kib}\n")
+            kib, shmem = got
+            self._memory_file.write(f"{wall:.1f},{sim_ns},{name},{kib},{shmem}\n")
             m = self.memory.setdefault(name, {"first_kib": kib, "first_sim_s": sim_ns / 1e9,
                                               "max_kib": kib})
             m.update(last_kib=kib, last_sim_s=sim_ns / 1e9, max_kib=max(m["max_kib"], kib))

@@ -1,8 +1,9 @@
 """Soak figures of a run: is memory flat, and was any tick lost?
 
-``python -m hil.soak RUN_DIR [--json]`` reads the run's ``memory.csv`` (resident memory of
-every process, sampled by the launcher every few wall seconds), ``telemetry.csv`` and
-``summary.json``, and prints per process its memory at the start, at the end and at most,
+``python -m hil.soak RUN_DIR [--json]`` reads the run's ``memory.csv`` (resident and shared
+memory of every process, sampled by the launcher every few wall seconds), ``telemetry.csv``
+and ``summary.json``, and prints per process its private memory (resident less shared) at
+the start, at the end and at most,
 and its growth in KiB per simulated hour, fitted (least squares) over the run's second half
 so that start-up and warm-up (caches filling, the first images) do not count. A process is
 *flat* when that growth would add less than ``FLAT_SHARE`` of its memory over a simulated
@@ -55,10 +56,15 @@ def _fit_slope(xs: list[float], ys: list[float]) -> float:
 
 
 def memory_trends(rows: list[dict[str, str]]) -> list[MemoryTrend]:
-    """Trends from ``memory.csv`` rows (wall_s, sim_time_ns, process, rss_kib)."""
+    """Trends from ``memory.csv`` rows (wall_s, sim_time_ns, process, rss_kib and, if
+    there, shmem_kib) of each process's private memory: resident less shared. Shared memory
+    is zenoh's shared-memory pool, a fixed-size segment (16 MiB) that a process maps once
+    and that counts in its resident memory as its pages are touched: a soak saw the
+    arbiter's resident memory step up by exactly that, once, 7.5 simulated hours in."""
     by: dict[str, list[tuple[float, int]]] = defaultdict(list)
     for r in rows:
-        by[r["process"]].append((int(r["sim_time_ns"]) / 1e9, int(r["rss_kib"])))
+        private = int(r["rss_kib"]) - int(r.get("shmem_kib") or 0)
+        by[r["process"]].append((int(r["sim_time_ns"]) / 1e9, private))
     out = []
     for name, pts in sorted(by.items()):
         pts.sort()

@@ -57,3 +57,19 @@ def test_trends_fit_the_second_half_only() -> None:
 
 def test_not_a_run_folder_exits_2(tmp_path: Path) -> None:
     assert main([str(tmp_path)]) == 2
+
+
+def test_a_shared_memory_segment_mapped_late_is_not_growth() -> None:
+    # zenoh's shared-memory pool (16 MiB), touched once late in a run: resident memory
+    # steps up by it, private memory (resident less shared) does not.
+    rows = []
+    for k in range(0, 49):
+        t_s = k * 1800
+        shmem = 16_384 if k >= 40 else 24
+        rows.append({"sim_time_ns": str(t_s * 10**9), "process": "arbiter",
+                     "rss_kib": str(160_000 + shmem), "shmem_kib": str(shmem)})
+    (trend,) = memory_trends(rows)
+    assert trend.flat and trend.growth_kib_per_h == 0.0
+    assert trend.first_kib == trend.last_kib == 160_000
+    without = [{k: v for k, v in r.items() if k != "shmem_kib"} for r in rows]
+    assert not memory_trends(without)[0].flat  # as resident memory, it would look like a leak
