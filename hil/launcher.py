@@ -285,7 +285,7 @@ class ErrorStats:
                 "rms": math.sqrt(self.sum_sq / self.n), "max_abs": self.max_abs}
 
 
-def process_rss_kib(pid: int) -> tuple[int, int] | None:
+def process_memory_kib(pid: int) -> tuple[int, int] | None:
     """Resident memory of a process and the shared memory in it (KiB, VmRSS and RssShmem
     of /proc/<pid>/status); None if gone."""
     rss = shmem = None
@@ -1260,7 +1260,7 @@ class Run(Launcher):
             self._memory_file.write("wall_s,sim_time_ns,process,rss_kib,shmem_kib\n")
         wall = now - (self.run_wall_start or self.wall_start)
         for name, pid in sorted(self._pids().items()):
-            got = process_rss_kib(pid)
+            got = process_memory_kib(pid)
             if got is None:
                 continue
             kib, shmem = got
