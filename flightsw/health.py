@@ -77,7 +77,7 @@ class HealthMonitor:
     _spot_records: int = 0
     _skews: list[tuple[int, int]] = field(default_factory=list)  # (beacon ns, skew ns)
     _beacon_sampled: int | None = None  # the beacon whose first sun record was taken
-    _exposures: list[int] = field(default_factory=list)  # the samples' exposure stamps
+    _last_exposure: int | None = None  # the last sample's exposure stamp
     _off_phase: int = 0  # records skipped in a row for their phase
     skew_rate_ppm: float = 0.0  # the skew's rate over the last samples
     _report_e2e: int = 0  # e2e_errors at the last report
@@ -131,18 +131,18 @@ class HealthMonitor:
         ``now_ns``; only the first after each beacon is a sample of the skew."""
         if now_ns is None or now_ns == self._beacon_sampled:
             return
-        if self._exposures:
+        if self._last_exposure is not None:
             # the same phase as the samples before, whole beacon periods on in the
             # sensor's time (a record lost at the tick makes the next one first: skip it)
-            d = (exposure_ns - self._exposures[-1]) % NS
+            d = (exposure_ns - self._last_exposure) % NS
             if min(d, NS - d) > self.phase_tolerance_ns:
                 self._off_phase += 1
                 if self._off_phase < 5:
                     return
-                self._skews, self._exposures = [], []  # the cadence changed: start again
+                self._skews = []  # the cadence changed: start again
         self._off_phase = 0
         self._beacon_sampled = now_ns
-        self._exposures = [*self._exposures[-10:], exposure_ns]
+        self._last_exposure = exposure_ns
         self._skews = [*self._skews[-10:], (now_ns, now_ns - exposure_ns)]
         if len(self._skews) < 2:
             return
