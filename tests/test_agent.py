@@ -222,7 +222,9 @@ def test_scan_explore_coasts_and_sweeps_the_field_round_the_sun_line() -> None:
         turning.append(s.turn is not Turn.NONE)
         boresight = att[:, 2]  # the sensor's +e3 in (ŝ, t̂, ĥ)
         cones.append(math.degrees(float(cone_angle_rad(boresight))))
-        sectors.add(int(math.degrees(math.atan2(boresight[2], boresight[1])) % 360.0 // 30.0))
+        # (% 12: an angle a hair below 0 is 360.0 after % 360.0 in floating point)
+        sectors.add(int(math.degrees(math.atan2(boresight[2], boresight[1])) % 360.0 // 30.0)
+                    % 12)
     # Edge-on throughout (no light force: the swarm does not disperse while it looks) ...
     assert max(abs(c - 90.0) for c in cones) <= 1.5
     # ... the ±60° field taken round: the boresight visited every 30° sector ...
