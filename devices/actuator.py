@@ -2,8 +2,9 @@
 
 It accepts ACT_TurnCmd (E2E-checked), reports the turning of each frame to the world
 (:class:`envsim.wire.Actuation` — the world applies it to the sail's attitude), and says
-what it did in ACT_Status. Three seconds of sail time without a valid command put it in
-SAFE: it holds the attitude and rejects turns until the commands come back.
+what it did in ACT_Status. A frame that ends with no command is reported as NONE. Three
+seconds of sail time without a valid command put it in SAFE: it holds the attitude and
+rejects turns until the commands come back.
 """
 
 from __future__ import annotations
@@ -96,3 +97,13 @@ class ActuatorDevice(DeviceNode):
             self.executed += 1
             self.last_turn, self.last_step_deg = turn, step
         return [], (frame * self.frame_ns, turn, step)
+
+    def on_frame_end(self, end_ns: int) -> tuple[int, int, float] | None:
+        """Every frame up to bus time ``end_ns`` (a frame's end) is in: if the frame that
+        ends there brought no command, its turning is NONE — reported once, as for a
+        command (None if it was already)."""
+        frame = end_ns // self.frame_ns - 1
+        if frame < 0 or (self.reported_frame is not None and self.reported_frame >= frame):
+            return None
+        self.reported_frame = frame
+        return frame * self.frame_ns, 0, 0.0

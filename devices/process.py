@@ -18,6 +18,12 @@ order: on the tick at t they first take every frame their lockstep bus delivers 
 :class:`envsim.wire.EffectsDone` mark for t. The world renders frame k only after every
 such mark reached the frame's start, so a command sent at any bus time before it is
 always in the picture, whatever the processes' timing.
+
+The actuator answers the world once per frame: when the frame's turning command comes, or,
+on a lockstep bench bus, when the bus has delivered everything up to the frame's end
+without one (a ``TIME`` event, ``wait_bus_time``): then NONE. A flight software that is
+dead, stopped or bus-off costs the world no wall-clock deadline, and the frame's outcome
+follows from the bus alone.
 """
 
 from __future__ import annotations
@@ -223,6 +229,16 @@ class DeviceProcess:
                 self.send(logic.on_tick(sim_ns, self.frame_ns))
             self.promise(sim_ns + self.frame_ns)
 
+    def on_frame_end(self, end_ns: int) -> None:
+        """Lockstep, actuator: every frame up to ``end_ns``, a frame's end, is delivered
+        (and taken: call after draining the bus); a frame without a command is NONE."""
+        with self.lock:
+            logic = self.logic
+            if isinstance(logic, ActuatorDevice) and self.publish_actuation is not None:
+                act = logic.on_frame_end(end_ns)
+                if act is not None:
+                    self.publish_actuation(*self.faults.actuation(act))
+
     def catch_up(self, t_ns: int, limit_s: float = CATCH_UP_LIMIT_S) -> None:
         """Take every frame a lockstep bus delivers before ``t_ns`` (other buses: none)."""
         wait = getattr(self.bus, "wait_bus_time", None)
@@ -412,6 +428,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         ticks: queue.SimpleQueue[int] = queue.SimpleQueue()
         wake_r, wake_w = os.pipe()
         os.set_blocking(wake_r, False)
+        # Lockstep actuator: the end of each ticked frame, watched for on the bus, and the
+        # ends the bus has reached (see the module docstring).
+        wait_bus_time = getattr(bus, "wait_bus_time", None)
+        watch = kind == "actuator" and dev.lockstep and wait_bus_time is not None
+        frame_ends: queue.SimpleQueue[int] = queue.SimpleQueue()
+        ended: queue.SimpleQueue[int] = queue.SimpleQueue()
 
         def on_clock(sample: Any) -> None:
             try:
@@ -424,6 +446,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 os.write(wake_w, b"\x01")
             else:
                 dev.on_tick(tick.sim_time_ns)
+                if watch:
+                    frame_ends.put(tick.sim_time_ns + dev.frame_ns)
 
         def on_sense(payload: bytes) -> None:
             try:
@@ -500,10 +524,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Faults injected during the run (hil.faults), applied at their sim time.
         subs.append(session.declare_subscriber(key(run, "ctl", "fault", sail, kind),
                                                of_payload(on_fault)))
+        def watch_frame_ends() -> None:
+            assert wait_bus_time is not None
+            while not stop.is_set():
+                try:
+                    end = frame_ends.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                while not stop.is_set():
+                    if wait_bus_time(end, 0.2):
+                        ended.put(end)
+                        os.write(wake_w, b"\x01")
+                        break
+
+        watcher = None
+        if watch and wait_bus_time is not None:
+            # TIME events from the first frame on: asked for, and known to the arbiter,
+            # before this device says it is up (and so before the world's first tick).
+            wait_bus_time(0, 0)
+            bus.barrier()  # type: ignore[attr-defined]
+            watcher = threading.Thread(target=watch_frame_ends, name="frame-ends", daemon=True)
+            watcher.start()
         dev.warm_up()  # load compiled kernels now, not in the first frame
         token = session.liveliness().declare_token(key(run, "proc", cfg["name"]))
         while not stop.is_set():
-            if not dev.synced:
+            if not (dev.synced or watch):
                 msg = bus.recv(timeout=0.2)
                 if msg is not None and not msg.is_error_frame:
                     dev.on_frame(msg)
@@ -522,7 +567,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                 except queue.Empty:
                     break
                 dev.on_tick_synced(t)
+            while True:
+                try:
+                    end = ended.get_nowait()
+                except queue.Empty:
+                    break
+                # The frames up to the end came before its TIME event: take them first.
+                while (msg := bus.recv(timeout=0)) is not None:
+                    if not msg.is_error_frame:
+                        dev.on_frame(msg)
+                dev.on_frame_end(end)
         token.undeclare()
+        if watcher is not None:
+            watcher.join()
         for s in subs:
             s.undeclare()
     if crashed:

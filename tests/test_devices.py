@@ -92,6 +92,18 @@ def test_actuator_reports_one_turning_per_frame_and_acks() -> None:
     assert rx.ok and rx.signals["ExecutedCount"] == 2 and rx.signals["AckResult"] == 1
 
 
+
+def test_actuator_says_none_for_a_frame_that_ends_without_a_command() -> None:
+    act, codec = ActuatorDevice(CLOCK), fsw_codec()
+    act.on_tick(0, NS)
+    _, a = act.on_frame(turn_cmd(codec, 1), 10_000_000)
+    assert a == (0, 1, 0.5) and act.on_frame_end(NS) is None  # frame 0 was answered
+    act.on_tick(NS, NS)
+    assert act.on_frame_end(2 * NS) == (NS, 0, 0.0)  # frame 1: no command came
+    assert act.on_frame_end(2 * NS) is None  # once
+    _, b = act.on_frame(turn_cmd(codec, 2), 2 * NS + 10_000_000)
+    assert b == (2 * NS, 2, 0.5) and act.executed == 2  # frames 0 and 2 turned, 1 did not
+
 def test_actuator_rejects_bad_frames_but_still_reports_the_frame() -> None:
     act, codec = ActuatorDevice(CLOCK), fsw_codec()
     act.on_tick(0, NS)

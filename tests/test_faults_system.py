@@ -180,3 +180,59 @@ def test_sigkill_of_the_launcher_leaves_readable_files_and_no_process(tmp_path: 
         for p in pids:  # only the PIDs this test's launcher started
             if _alive(p):
                 os.kill(p, signal.SIGKILL)
+
+
+FRAME_END = """
+[run]
+name = "frame-end"
+duration_s = 20
+seed = 5
+deadline_ms = 1500
+[[ball]]
+name = "ball"
+[[sail]]
+name = "sail0"
+theta_deg = 30.0
+[sail.fsw]
+behaviour = "hold-theta"
+theta_deg = -35.3
+[outputs]
+report = false
+[[fault]]
+kind = "kill"
+sail = "sail0"
+process = "fsw"
+restart = true
+start_s = 5
+end_s = 8
+[[fault]]
+kind = "stuck_dominant"
+bus = "sail0"
+start_s = 13
+end_s = 16
+"""
+
+
+def test_a_frame_without_a_command_is_none_at_its_end_not_at_a_deadline(tmp_path: Path) -> None:
+    """No flight software (killed 5 … 9 s) and no bus (stuck dominant 13 … 16 s): no turning
+    command reaches the actuator, and it says NONE when the bus has delivered the frame to
+    its end. The world never waits for its wall-clock deadline, and the sail does not turn.
+    """
+    (tmp_path / "s.toml").write_text(FRAME_END)
+    b = Bench(Run(load(tmp_path / "s.toml"), tmp_path / "run"))
+    try:
+        assert b.wait_done() == 0
+    finally:
+        b.stop()
+        b.run.stop_all()
+    out = tmp_path / "run"
+    s = json.loads((out / "summary.json").read_text())
+    assert s["outcome"] == "finished" and s["missed_deadlines"] == 0
+    rows = [r for r in csv.DictReader((out / "telemetry.csv").open()) if r["body"] == "sail0"]
+    turning = {int(r["sim_time_ns"]) // 10**9: int(r["turning"]) for r in rows}
+    assert sorted(turning) == list(range(20))  # a row every tick
+    assert all(turning[k] for k in range(5))  # turning towards −35.3° before the faults
+    # killed at 5 s, up again at 9 s (the world waited before frame 9 s): no command
+    assert [turning[k] for k in range(5, 9)] == [0] * 4
+    assert [turning[k] for k in range(13, 16)] == [0] * 3  # every node bus-off
+    assert any(turning[k] for k in range(16, 20))  # and turning again once it clears
