@@ -69,7 +69,14 @@ class ActuatorDevice(DeviceNode):
                 self.last_valid_ns = sim_ns
             return [], None
         frame = sim_ns // self.frame_ns
-        first = self.reported_frame != frame
+        if self.reported_frame == frame:
+            # One command per frame (and per second) at most: later ones in the frame are
+            # neither executed nor acked (bad ones still counted). So status and heartbeat
+            # say the same whenever the world's next tick comes, however many were queued
+            # (a backlog after a bus fault).
+            if c.result is not AckResult.ACCEPTED:
+                self.rejected += 1
+            return [], None
         turn, step = 0, 0.0
         result = c.result
         if result is AckResult.ACCEPTED:
@@ -88,8 +95,6 @@ class ActuatorDevice(DeviceNode):
         else:
             self.rejected += 1
         self.ack_counter, self.ack_result = max(c.counter, 0), result
-        if not first:
-            return [], None  # one turning per frame (and per second) at most
         self.reported_frame = frame
         if result is not AckResult.ACCEPTED:
             turn, step = 0, 0.0

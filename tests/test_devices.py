@@ -93,6 +93,21 @@ def test_actuator_reports_one_turning_per_frame_and_acks() -> None:
 
 
 
+def test_actuator_acks_the_command_of_the_frame_not_the_later_ones() -> None:
+    act, codec = ActuatorDevice(CLOCK), fsw_codec()
+    act.on_tick(0, NS)
+    act.on_frame(turn_cmd(codec, 1), 10_000_000)
+    bad = turn_cmd(codec, 2)
+    bad.data = bytearray([bad.data[0] ^ 0xFF, *bad.data[1:]])
+    assert act.on_frame(bad, 20_000_000) == ([], None)  # later in the same frame
+    assert act.on_frame(turn_cmd(codec, 3), 30_000_000) == ([], None)
+    assert act.rejected == 1 and act.ack_result is AckResult.ACCEPTED and act.ack_counter == 0
+    status = next(o.msg for o in act.on_tick(NS, NS) if o.msg.arbitration_id == 0x430)
+    rx = codec.decode(status)
+    assert (rx.signals["LastTurn"], rx.signals["AckCounter"], rx.signals["AckResult"]) == \
+        (1, 0, 1)
+
+
 def test_actuator_says_none_for_a_frame_that_ends_without_a_command() -> None:
     act, codec = ActuatorDevice(CLOCK), fsw_codec()
     act.on_tick(0, NS)

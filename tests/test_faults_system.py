@@ -217,15 +217,19 @@ def test_a_frame_without_a_command_is_none_at_its_end_not_at_a_deadline(tmp_path
     """No flight software (killed 5 … 9 s) and no bus (stuck dominant 13 … 16 s): no turning
     command reaches the actuator, and it says NONE when the bus has delivered the frame to
     its end. The world never waits for its wall-clock deadline, and the sail does not turn.
+    Run twice: the same bits, the backlog of commands after the bus fault included.
     """
     (tmp_path / "s.toml").write_text(FRAME_END)
-    b = Bench(Run(load(tmp_path / "s.toml"), tmp_path / "run"))
-    try:
-        assert b.wait_done() == 0
-    finally:
-        b.stop()
-        b.run.stop_all()
-    out = tmp_path / "run"
+    outs = []
+    for i in range(2):
+        b = Bench(Run(load(tmp_path / "s.toml"), tmp_path / f"run{i}"))
+        try:
+            assert b.wait_done() == 0
+        finally:
+            b.stop()
+            b.run.stop_all()
+        outs.append(tmp_path / f"run{i}")
+    out = outs[0]
     s = json.loads((out / "summary.json").read_text())
     assert s["outcome"] == "finished" and s["missed_deadlines"] == 0
     rows = [r for r in csv.DictReader((out / "telemetry.csv").open()) if r["body"] == "sail0"]
@@ -236,3 +240,5 @@ def test_a_frame_without_a_command_is_none_at_its_end_not_at_a_deadline(tmp_path
     assert [turning[k] for k in range(5, 9)] == [0] * 4
     assert [turning[k] for k in range(13, 16)] == [0] * 3  # every node bus-off
     assert any(turning[k] for k in range(16, 20))  # and turning again once it clears
+    for name in ("telemetry.csv", "can/sail0.log"):
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
