@@ -524,6 +524,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Faults injected during the run (hil.faults), applied at their sim time.
         subs.append(session.declare_subscriber(key(run, "ctl", "fault", sail, kind),
                                                of_payload(on_fault)))
+
         def watch_frame_ends() -> None:
             assert wait_bus_time is not None
             while not stop.is_set():
