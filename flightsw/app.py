@@ -748,6 +748,9 @@ class FlightSoftware:
 def run(config: Config, bus: can.BusABC, stop: list[bool]) -> None:
     """The flight loop: receive, step, send, until ``stop[0]`` is set."""
     fsw = FlightSoftware(config)
+    # The controller takes only the ICD's frames for the flight software: foreign traffic
+    # (a babbling node's) never reaches it, nor, on a lockstep bench bus, asks it to answer.
+    bus.set_filters(fsw.codec.rx_filters())
     while not stop[0]:
         msg = bus.recv(timeout=0.5)
         if msg is None:

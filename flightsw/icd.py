@@ -122,6 +122,12 @@ class Codec:
             bitrate_switch=m.is_fd,
         )
 
+    def rx_filters(self, node: str = "FSW") -> can.typechecking.CanFilters:
+        """python-can acceptance filters for the messages the DBC addresses to ``node``:
+        what its controller lets in (error frames always pass)."""
+        return [{"can_id": m.frame_id, "can_mask": 0x7FF, "extended": False}
+                for m in self.db.messages if node in m.receivers]
+
     def decode(self, msg: can.Message) -> Rx:
         """Check DLC, Crc and Counter (ICD receiver rules 1–4), then decode the signals."""
         try:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import can
@@ -273,6 +274,28 @@ def test_bad_frames_are_counted_not_raised() -> None:
     assert feed(fsw, [bad_crc, short, unknown, good, good]) == []
     assert fsw.codec.e2e_errors == 3  # CRC, DLC, then the repeated counter
     assert Codec(dbc_path()).decode(unknown).status is RxStatus.UNKNOWN_ID
+
+
+def test_the_controller_takes_what_the_icd_addresses_to_the_flight_software() -> None:
+    # Truth: the ICD's message table (devices/ICD.md), receiver FSW, or "all" from another
+    # node; not the DBC the filters are made from.
+    want = set()
+    for line in (Path(dbc_path()).parent / "ICD.md").read_text().splitlines():
+        cells = [c.strip() for c in line.split("|")]
+        if len(cells) > 4 and cells[1].startswith("0x"):
+            sender, receiver = cells[3], cells[4]
+            if receiver == "FSW" or (receiver == "all" and sender != "FSW"):
+                want.add(int(cells[1], 16))
+    filters = Codec(dbc_path()).rx_filters()
+    assert {f["can_id"] for f in filters} == want
+    assert {0x010, 0x011, 0x240, 0x430, 0x702} <= want and not want & {0x000, 0x0B0, 0x701}
+    assert all(f["can_mask"] == 0x7FF and f.get("extended") is False for f in filters)
+    with can.Bus(interface="virtual", channel="fsw-filters", can_filters=filters) as fsw, \
+            can.Bus(interface="virtual", channel="fsw-filters") as other:
+        for ident in (0x001, 0x0B0, 0x240):  # a babbler's, the FSW's own command, a record
+            other.send(can.Message(arbitration_id=ident, data=bytes(8), is_extended_id=False))
+        got = [m.arbitration_id for m in iter(lambda: fsw.recv(0.1), None)]
+    assert got == [0x240]
 
 
 def test_edge_on_turns_away_then_counts_blind_steps() -> None:
