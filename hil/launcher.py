@@ -52,6 +52,7 @@ from hil.scenario import Scenario
 from hil.topology import Proc, processes
 
 STOP_GRACE_S = 5.0
+WORLD_DONE_GRACE_S = 2.0  # a world that exited 0: how long its last status may lag its exit
 START_TIMEOUT_S = 120.0
 MEMORY_PERIOD_S = 5.0  # wall seconds between memory samples (memory.csv)
 # How a child ends when it was told to stop (clean exit, or SIGINT/SIGTERM not handled).
@@ -1129,6 +1130,14 @@ class Run(Launcher):
                     self._do_releases()
                     self._do_restarts(cfg_dir, log_dir)
                     dead = self._dead_child()
+                    if dead is not None and dead.proc.role == "world" and dead.exit_code == 0:
+                        # It ended on its own: its last status (done) may still be on the
+                        # way, behind its exit.
+                        with status_cond:
+                            status_cond.wait_for(lambda: self.world_status is not None
+                                                 and self.world_status.done,
+                                                 WORLD_DONE_GRACE_S)
+                            st = self.world_status
                     if st is not None and st.done:
                         self.outcome = "finished"
                         break
