@@ -92,7 +92,6 @@ def test_actuator_reports_one_turning_per_frame_and_acks() -> None:
     assert rx.ok and rx.signals["ExecutedCount"] == 2 and rx.signals["AckResult"] == 1
 
 
-
 def test_actuator_acks_the_command_of_the_frame_not_the_later_ones() -> None:
     act, codec = ActuatorDevice(CLOCK), fsw_codec()
     act.on_tick(0, NS)
@@ -118,6 +117,7 @@ def test_actuator_says_none_for_a_frame_that_ends_without_a_command() -> None:
     assert act.on_frame_end(2 * NS) is None  # once
     _, b = act.on_frame(turn_cmd(codec, 2), 2 * NS + 10_000_000)
     assert b == (2 * NS, 2, 0.5) and act.executed == 2  # frames 0 and 2 turned, 1 did not
+
 
 def test_actuator_rejects_bad_frames_but_still_reports_the_frame() -> None:
     act, codec = ActuatorDevice(CLOCK), fsw_codec()
