@@ -253,6 +253,10 @@ class DeviceProcess:
             elif time.monotonic() > give_up:
                 self.catch_up_timeouts += 1  # the bus never got there: counted, go on
                 break
+        self.take_queued()
+
+    def take_queued(self) -> None:
+        """Handle every frame already queued on the bus, without waiting for more."""
         while (msg := self.bus.recv(timeout=0)) is not None:
             if not msg.is_error_frame:
                 self.on_frame(msg)
@@ -573,10 +577,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     end = ended.get_nowait()
                 except queue.Empty:
                     break
-                # The frames up to the end came before its TIME event: take them first.
-                while (msg := bus.recv(timeout=0)) is not None:
-                    if not msg.is_error_frame:
-                        dev.on_frame(msg)
+                dev.take_queued()  # the frames up to the end came before its TIME event
                 dev.on_frame_end(end)
         token.undeclare()
         if watcher is not None:
