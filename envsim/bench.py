@@ -6,6 +6,13 @@ Sail-steps per second on one core with gravity and light force, for 1 sail and f
 sails, beside REBOUND (leapfrog, test particles, same dt) run in the same process as the
 reference, and the wall time of ``envsim table1`` with its start-up. REBOUND is a
 benchmark-only extra (``pip install rebound``); without it the reference is reported absent.
+
+``render [--loop-sails N] [--loop-duration S] [--no-loop]``:
+
+Render (the world's) and on-board processing (the device's) time per frame of every
+sensor at its default resolution, then the bench's loop benchmark re-run with every device
+on (:func:`hil.bench.loop_figures`, ``devices="all"``): ``N`` sails (10), ``S`` simulated
+seconds (30), every process real. Target: ≥ 100× real time for 10 sails.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 # Targets from the physics issue, on the 2-core reference machine.
 TARGETS = {"one_sail_steps_per_s": 3e7, "thousand_sails_steps_per_s": 1.2e8, "table1_wall_s": 1.5}
@@ -153,11 +161,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("what", nargs="?", default="physics", choices=["physics", "render"])
     p.add_argument("--json", action="store_true")
     p.add_argument("--quick", action="store_true", help="a tenth of the steps (smoke test)")
+    p.add_argument("--loop-sails", type=int, default=10,
+                   help="render: sails in the loop benchmark with every device on (10)")
+    p.add_argument("--loop-duration", type=float, default=30.0,
+                   help="render: simulated seconds of that loop benchmark (30)")
+    p.add_argument("--no-loop", action="store_true",
+                   help="render: per-frame figures only, no loop benchmark")
     args = p.parse_args(argv)
+    if args.loop_sails < 1 or args.loop_duration <= 0:
+        p.error(f"--loop-sails must be ≥ 1 and --loop-duration > 0; got {args.loop_sails} "
+                f"and {args.loop_duration}")
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     if args.what == "render":
         rres = run_render()
-        print(json.dumps(rres, indent=1) if args.json else _render_report(rres))
+        if not args.json:
+            print(_render_report(rres), flush=True)
+        if not args.no_loop:
+            rres["loop_all_devices"] = run_loop_all_devices(args.loop_sails, args.loop_duration,
+                                                            progress=not args.json)
+        if args.json:
+            print(json.dumps(rres, indent=1))
+        elif not args.no_loop:
+            print(_loop_report(rres["loop_all_devices"]))  # type: ignore[arg-type]
         return 0
     res = run_physics(quick=args.quick)
     print(json.dumps(res, indent=1) if args.json else _report(res))
@@ -191,6 +216,40 @@ def run_render() -> dict[str, object]:
     shutter.pop("link", None)
     return {"sunsensor_us": sun, "stereo_ms": stereo, "flash_ms": bench_flashes(n_frames=200),
             "shutter": shutter}
+
+
+LOOP_ALL_TARGET = 100.0  # the 10-sail lockstep bench with every device on, × real time
+
+
+def run_loop_all_devices(n_sails: int, duration_s: float,
+                         progress: bool = False) -> dict[str, Any]:
+    """The bench's loop benchmark with every device on every sail (the sensor issue asks
+    it of this benchmark): speed and CPU per frame by process kind."""
+    import tempfile
+    from pathlib import Path
+
+    from hil.bench import loop_figures
+
+    if progress:
+        print(f"  loop benchmark, every device on: {n_sails} sails for {duration_s:g} "
+              "simulated s, every process real (starting them takes a while)…", flush=True)
+    with tempfile.TemporaryDirectory(prefix="envsim-loop-") as tmp:
+        return loop_figures(n_sails, duration_s, Path(tmp), devices="all")
+
+
+def _loop_report(r: dict[str, Any]) -> str:
+    target = LOOP_ALL_TARGET if r["sails"] == 10 else None
+    verdict = "" if target is None else (
+        f" (target ≥ {target:g}× for 10 sails: "
+        f"{'met' if r['realtime_factor'] >= target else 'NOT met'})")
+    lines = [f"  loop, {r['sails']} sails with {', '.join(r['devices'])}: "
+             f"{r['realtime_factor']:.1f}× real time, {r['wall_ms_per_frame']:.1f} ms per "
+             f"1-s frame, {r['missed_deadlines']} missed deadlines{verdict}",
+             f"    CPU per frame ({r['cpu_cores_used']:.2f} of {os.cpu_count()} cores; others "
+             f"on the machine used {r['others_busy']:.0%} of it):"]
+    for stage, ms in sorted(r["cpu_ms_per_frame"].items(), key=lambda kv: -kv[1]):
+        lines.append(f"      {ms:8.2f} ms  {stage}")
+    return "\n".join(lines)
 
 
 def _render_report(res: dict[str, object]) -> str:

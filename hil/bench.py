@@ -16,6 +16,14 @@ Measures the virtual CAN bus with real processes on this machine:
   a bare router, no arbiter): its loss and the share of frames whose predecessor differs
   between receivers — what the arbiter exists to prevent.
 
+``python -m hil.bench loop [--sails 1,4,10] [--duration 60] [--devices basic|all] [--json]``
+
+The whole bench in lockstep, every process real, for each sail count: simulated seconds
+per wall second, CPU per frame by process kind, the wall time the arbiters waited for
+answers and, with the ``basic`` devices (sun sensor, actuator, clock), the same frames in
+one process without zenoh. ``all`` puts every device on every sail (LED array, stereo rig
+and shutter bank too, used as the sensor scenarios use them).
+
 Numbers depend on the machine and on whatever else runs on it; the load average is
 reported with them.
 """
@@ -24,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import resource
 import struct
@@ -401,15 +410,43 @@ def _can_bench(args: argparse.Namespace) -> int:
 # -- loop: the whole bench in lockstep -------------------------------------------------------
 
 LOOP_TARGETS = {1: 1000.0, 10: 100.0}  # simulated seconds per wall second (bench issue)
+# With every device on, the sensor issue asks the 10-sail bench to stay ≥ 100×.
+LOOP_TARGETS_ALL = {10: 100.0}
 REFERENCES = "NOS3 0.66–0.75× (1 spacecraft), 0.22× (8); PX4 SITL lockstep tests at 10×"
+# What each sail carries: the bench issue's three devices, or every device of the sensor
+# issue (the in-process bench has no stereo rig or shutter bank, so "all" has no
+# in-process reference).
+LOOP_DEVICES = {"basic": ("sunsensor", "actuator", "clock"),
+                "all": ("sunsensor", "actuator", "clock", "led", "stereo", "shutter")}
+AU_M = 149_597_870_000.0
+LOOP_SPACING_M = 1000.0  # along the orbit between neighbouring sails, "all" devices
 
 
-def _loop_scenario(n_sails: int, duration_s: float) -> str:
+def _loop_scenario(n_sails: int, duration_s: float, devices: str = "basic") -> str:
+    """The loop benchmark's scenario: ``n_sails`` sails holding θ = −35.3° beside a ball.
+
+    With ``devices="all"`` each sail also carries the LED array, the stereo rig and the
+    shutter bank and uses them as the sensor scenarios do: the sails are 1 km apart along
+    the orbit, the flight software runs the firefly link (its sun sensor reads flashes
+    at 10 Hz; a hello every 30 s) and keeps its stereo rig tracking the ball; the shutter
+    bank is powered (heartbeat, status) but sends no bulk data, which is a transfer
+    between one pair of sails (``scenarios/bulk-link.toml`` measures that).
+    """
+    if devices not in LOOP_DEVICES:
+        raise ValueError(f"devices: got {devices!r}; expected one of {', '.join(LOOP_DEVICES)}")
     lines = [f"[run]\nname = \"loop{n_sails}\"\nduration_s = {duration_s}\nseed = 1\n",
              "[[ball]]\nname = \"ball\"\n"]
     for i in range(n_sails):
-        lines.append(f"[[sail]]\nname = \"s{i}\"\nphase_deg = {i * 1e-6}\n"
-                     f"clock_drift_ppm = {5.0 * i}\n[sail.fsw]\ntheta_deg = -35.3\n")
+        if devices == "all":
+            phase = math.degrees((i + 1) * LOOP_SPACING_M / AU_M)
+            kit = ", ".join(f'"{d}"' for d in LOOP_DEVICES["all"])
+            lines.append(f"[[sail]]\nname = \"s{i}\"\nphase_deg = {phase!r}\n"
+                         f"clock_drift_ppm = {5.0 * i}\ndevices = [{kit}]\n"
+                         "[sail.fsw]\ntheta_deg = -35.3\nfirefly = true\n"
+                         "firefly_hello_s = 30.0\nstereo_track = true\n")
+        else:
+            lines.append(f"[[sail]]\nname = \"s{i}\"\nphase_deg = {i * 1e-6}\n"
+                         f"clock_drift_ppm = {5.0 * i}\n[sail.fsw]\ntheta_deg = -35.3\n")
     return "\n".join(lines)
 
 
@@ -422,6 +459,8 @@ def _cpu_by_stage(cpu_s: dict[str, float]) -> dict[str, float]:
                  "arbiter": "bus arbiters (wire model, lockstep rounds) + zenoh router",
                  "fsw": "flight software", "clock": "device: sail clock",
                  "actuator": "device: attitude actuator", "sunsensor": "device: sun sensor",
+                 "led": "device: LED array", "stereo": "device: stereo camera rig",
+                 "shutter": "device: shutter bank",
                  "launcher": "launcher (recording telemetry and CAN logs)"}.get(kind, kind)
         out[label] = out.get(label, 0.0) + sec
     return out
@@ -472,11 +511,13 @@ def inprocess_figures(sc: Any, frames: int) -> dict[str, Any]:
             "stage_ms_per_frame": stages}
 
 
-def loop_figures(n_sails: int, duration_s: float, workdir: Path) -> dict[str, Any]:
-    """Run ``n_sails`` sails (each: world share, 3 devices, a bus, flight software) in
-    lockstep for ``duration_s`` sim seconds; return the speed and where the time went:
-    each process's CPU per frame while the run ran, the wall time the arbiters waited for
-    answers, and the same frames computed in one process without zenoh."""
+def loop_figures(n_sails: int, duration_s: float, workdir: Path,
+                 devices: str = "basic") -> dict[str, Any]:
+    """Run ``n_sails`` sails (each: world share, its devices — ``LOOP_DEVICES[devices]`` —,
+    a bus, flight software) in lockstep for ``duration_s`` sim seconds; return the speed
+    and where the time went: each process's CPU per frame while the run ran, the wall time
+    the arbiters waited for answers, and (``basic`` devices) the same frames computed in
+    one process without zenoh."""
     from hil.launcher import Run
     from hil.scenario import load
 
@@ -487,10 +528,11 @@ def loop_figures(n_sails: int, duration_s: float, workdir: Path) -> dict[str, An
             machine.append(_machine_cpu())  # at the run's start and at its end
             return super()._cpu_now()
 
-    path = workdir / f"loop{n_sails}.toml"
-    path.write_text(_loop_scenario(n_sails, duration_s))
+    name = f"loop{n_sails}" + ("" if devices == "basic" else f"-{devices}")
+    path = workdir / f"{name}.toml"
+    path.write_text(_loop_scenario(n_sails, duration_s, devices))
     sc = load(path)
-    run = MeasuredRun(sc, workdir / f"loop{n_sails}")
+    run = MeasuredRun(sc, workdir / name)
     run.progress_stream = open(os.devnull, "w")  # noqa: SIM115 - closed with the run
     status = run.execute()
     s = run.summary
@@ -506,15 +548,18 @@ def loop_figures(n_sails: int, duration_s: float, workdir: Path) -> dict[str, An
         (b0, t0), (b1, t1) = machine[0], machine[-1]
         busy = (b1 - b0) / max(1, t1 - t0)
     cores = os.cpu_count() or 1
-    inproc = inprocess_figures(sc, max(10, min(frames, 60)))
+    inproc = (inprocess_figures(sc, max(10, min(frames, 60))) if devices == "basic"
+              else None)
+    targets = LOOP_TARGETS if devices == "basic" else LOOP_TARGETS_ALL
     return {
         "sails": n_sails,
+        "devices": list(LOOP_DEVICES[devices]),
         "status": status,
         "sim_seconds": s["sim_seconds"],
         "wall_seconds": wall,
         "startup_seconds": s["startup_seconds"],
         "realtime_factor": s["realtime_factor"],
-        "target": LOOP_TARGETS.get(n_sails),
+        "target": targets.get(n_sails),
         "missed_deadlines": s["missed_deadlines"],
         "wall_ms_per_frame": 1e3 * wall / frames,
         "cpu_ms_per_frame": {k: 1e3 * v / frames for k, v in cpu.items()},
@@ -539,12 +584,13 @@ def _loop_bench(args: argparse.Namespace) -> int:
     results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="hil-loop-") as tmp:
         for n in (int(x) for x in args.sails.split(",")):
-            results.append(loop_figures(n, args.duration, Path(tmp)))
+            results.append(loop_figures(n, args.duration, Path(tmp), args.devices))
     if args.json:
         print(json.dumps({"loop": results, "references": REFERENCES}, indent=1))
         return 0
     print("hil bench loop: lockstep, every process real (world, devices, buses, flight "
-          f"software); {os.cpu_count()} CPUs")
+          f"software); {os.cpu_count()} CPUs; devices per sail: "
+          f"{', '.join(LOOP_DEVICES[args.devices])}")
     for r in results:
         target = r["target"]
         verdict = "" if target is None else (
@@ -561,6 +607,10 @@ def _loop_bench(args: argparse.Namespace) -> int:
         for stage, ms in r["stage_ms_per_frame"].items():
             print(f"        {ms:8.3f} ms  wall: {stage}")
         ip = r["in_process"]
+        if ip is None:
+            print("        (no in-process reference: the in-process bench has no stereo rig "
+                  "or shutter bank)")
+            continue
         print(f"        the same frames in one process, no zenoh: {ip['ms_per_frame']:.3f} ms "
               f"per frame ({ip['realtime_factor']:.0f}× real time):")
         for stage, ms in ip["stage_ms_per_frame"].items():
@@ -583,6 +633,9 @@ def main(argv: list[str] | None = None) -> int:
     lp = sub.add_parser("loop", help="the whole bench in lockstep: sim s per wall s")
     lp.add_argument("--sails", default="1,4,10", help="sail counts (1,4,10)")
     lp.add_argument("--duration", type=float, default=60.0, help="sim seconds per run (60)")
+    lp.add_argument("--devices", choices=sorted(LOOP_DEVICES), default="basic",
+                    help="what each sail carries: basic (sun sensor, actuator, clock) or "
+                         "all (also the LED array, stereo rig and shutter bank)")
     lp.add_argument("--json", action="store_true")
     lp.set_defaults(func=_loop_bench)
     n = sub.add_parser("_node", help=argparse.SUPPRESS)

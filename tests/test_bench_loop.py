@@ -1,0 +1,69 @@
+"""The loop benchmark's scenarios (``python -m hil.bench loop --devices basic|all``), and one
+short run of it with every device on, every process real."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from hil.bench import LOOP_DEVICES, _cpu_by_stage, _loop_scenario, loop_figures
+from hil.scenario import DEVICE_KINDS, load
+
+AU_M = 149_597_870_000.0
+
+
+def _load(tmp_path: Path, text: str):  # type: ignore[no-untyped-def]
+    path = tmp_path / "loop.toml"
+    path.write_text(text)
+    return load(path)
+
+
+def test_basic_sails_carry_the_bench_issues_three_devices(tmp_path: Path) -> None:
+    sc = _load(tmp_path, _loop_scenario(4, 60.0))
+    assert [s["name"] for s in sc.sails] == ["s0", "s1", "s2", "s3"]
+    for s in sc.sails:
+        assert sorted(s["devices"]) == ["actuator", "clock", "sunsensor"]
+        assert s["fsw"]["theta_deg"] == -35.3
+        assert not s["fsw"]["firefly"] and not s["fsw"]["stereo_track"]
+
+
+def test_all_devices_sails_carry_every_device_and_use_them(tmp_path: Path) -> None:
+    sc = _load(tmp_path, _loop_scenario(3, 30.0, "all"))
+    assert sc.data["run"]["duration_s"] == 30.0
+    for i, s in enumerate(sc.sails):
+        assert sorted(s["devices"]) == sorted(DEVICE_KINDS)
+        assert s["fsw"]["firefly"] and s["fsw"]["stereo_track"]
+        assert s["fsw"]["firefly_hello_s"] == 30.0
+        # 1 km apart along the orbit, the first 1 km ahead of the ball
+        along_m = math.radians(s["phase_deg"]) * AU_M
+        assert along_m == pytest.approx(1000.0 * (i + 1), rel=1e-9)
+
+
+def test_an_unknown_device_set_is_refused() -> None:
+    with pytest.raises(ValueError, match="devices: got 'some'; expected one of basic, all"):
+        _loop_scenario(1, 10.0, "some")
+
+
+def test_every_device_kind_has_a_label_in_the_cpu_table() -> None:
+    cpu = {f"s0-{kind}": 1.0 for kind in DEVICE_KINDS}
+    labels = _cpu_by_stage({**cpu, "s0-fsw": 1.0, "world": 1.0, "arbiter": 1.0})
+    assert len(labels) == len(DEVICE_KINDS) + 3
+    assert all(" " in label for label in labels)  # described, never a bare process kind
+    assert set(LOOP_DEVICES["all"]) == set(DEVICE_KINDS)
+
+
+@pytest.mark.system
+def test_the_all_devices_loop_runs_every_device_process(tmp_path: Path) -> None:
+    r = loop_figures(1, 5.0, tmp_path, devices="all")
+    assert r["status"] == 0
+    assert r["sim_seconds"] == 5.0
+    assert r["missed_deadlines"] == 0
+    assert r["devices"] == list(LOOP_DEVICES["all"])
+    assert r["target"] is None  # the sensor issue's target is for 10 sails
+    assert r["in_process"] is None  # the in-process bench has no stereo rig or shutters
+    for label in ("device: LED array", "device: stereo camera rig", "device: shutter bank",
+                  "device: sun sensor", "device: attitude actuator", "device: sail clock"):
+        assert r["cpu_ms_per_frame"][label] > 0.0, label
+    assert r["realtime_factor"] > 0.0
