@@ -10,7 +10,8 @@ so that start-up and warm-up (caches filling, the first images) do not count. A 
 month. Ticks: telemetry must have one row per body per frame, every frame.
 
 Run a soak with ``hil run scenarios/soak.toml`` (4 sails, a simulated month; shorten it
-with ``--set run.duration_s=…``), then this on its folder.
+with ``--set run.duration_s=…``), then this on its folder — or on the folder of a soak
+still going (or killed), to see its figures so far.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import csv
 import json
 import math
 import sys
+import tomllib
 from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -79,27 +81,65 @@ def memory_trends(rows: list[dict[str, str]]) -> list[MemoryTrend]:
     return out
 
 
-def ticks_lost(run_dir: Path) -> tuple[int, int]:
-    """(frames expected, frames with a row for every body missing) from telemetry."""
-    summary = json.loads((run_dir / "summary.json").read_text())
-    frames = int(summary.get("frames") or 0)
+def _frame_ns(run_dir: Path) -> int:
+    """The run's frame length (ns), from the scenario as run (1 s if it is not there)."""
+    try:
+        with (run_dir / "scenario.toml").open("rb") as fh:
+            return int(tomllib.load(fh).get("run", {}).get("frame_ms", 1000)) * 1_000_000
+    except (OSError, tomllib.TOMLDecodeError, TypeError, ValueError):
+        return 1_000_000_000
+
+
+def _telemetry_rows(run_dir: Path) -> Counter[int]:
+    """Rows per frame (sim_time_ns → rows) of ``telemetry.csv``; a last line without its
+    newline (a run still writing, or killed mid-line) is left out."""
     with (run_dir / "telemetry.csv").open() as fh:
-        rows = Counter(r["sim_time_ns"] for r in csv.DictReader(fh))
+        lines = fh.readlines()
+    if lines and not lines[-1].endswith("\n"):
+        lines.pop()
+    return Counter(int(r["sim_time_ns"]) for r in csv.DictReader(lines))
+
+
+def ticks_lost(run_dir: Path, summary: dict[str, object] | None = None) -> tuple[int, int]:
+    """(frames expected, frames with a row for every body missing) from telemetry.
+
+    With no ``summary`` (a run still going, or killed before its end) the frames expected
+    are those from 0 to the last frame written, and that last frame does not count while
+    its rows are still coming."""
+    rows = _telemetry_rows(run_dir)
     bodies = max(rows.values(), default=0)
+    if summary is not None:
+        frames = int(str(summary.get("frames") or 0))
+    else:
+        times = sorted(rows)
+        if times and rows[times[-1]] < bodies:
+            del rows[times.pop()]
+        frames = times[-1] // _frame_ns(run_dir) + 1 if times else 0
     full = sum(1 for n in rows.values() if n == bodies)
     return frames, frames - full
 
 
 def analyse(run_dir: Path) -> dict[str, object]:
-    """The soak figures of a run folder."""
+    """The soak figures of a run folder — a finished one, or one still going or killed
+    (no ``summary.json`` yet: the figures of what is written so far)."""
     path = run_dir / "memory.csv"
     if not path.exists():
         raise FileNotFoundError(f"{path}: no memory.csv; is {run_dir} a run folder of "
                                 "hil run (made since memory sampling exists)?")
     with path.open() as fh:
-        trends = memory_trends(list(csv.DictReader(fh)))
-    frames, lost = ticks_lost(run_dir)
-    summary = json.loads((run_dir / "summary.json").read_text())
+        samples = list(csv.DictReader(fh))
+    trends = memory_trends(samples)
+    summary_path = run_dir / "summary.json"
+    summary: dict[str, object] | None = None
+    if summary_path.exists():
+        summary = json.loads(summary_path.read_text())
+    frames, lost = ticks_lost(run_dir, summary)
+    if summary is None:
+        last = samples[-1] if samples else {}
+        wall = float(last.get("wall_s") or 0.0)
+        sim = int(last.get("sim_time_ns") or 0) / 1e9
+        summary = {"outcome": "no summary.json yet (running, or killed before its end)",
+                   "sim_seconds": sim, "realtime_factor": sim / wall if wall > 0 else None}
     return {"run": str(run_dir), "outcome": summary.get("outcome"),
             "sim_seconds": summary.get("sim_seconds"),
             "realtime_factor": summary.get("realtime_factor"),

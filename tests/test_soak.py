@@ -73,3 +73,29 @@ def test_a_shared_memory_segment_mapped_late_is_not_growth() -> None:
     assert trend.first_kib == trend.last_kib == 160_000
     without = [{k: v for k, v in r.items() if k != "shmem_kib"} for r in rows]
     assert not memory_trends(without)[0].flat  # as resident memory, it would look like a leak
+
+
+def test_a_run_still_going_is_read_up_to_its_last_whole_frame(tmp_path: Path) -> None:
+    d = _run_dir(tmp_path, 0.0)
+    (d / "summary.json").unlink()  # running, or killed: no summary yet
+    (d / "scenario.toml").write_text("[run]\nframe_ms = 1000\n")
+    with (d / "telemetry.csv").open("a") as fh:
+        fh.write(f"{10 * 10**9},sail0\n")  # frame 10: its ball row not yet written
+        fh.write(f"{11 * 10**9},sa")  # and a line cut short
+    a = analyse(d)
+    assert a["frames"] == 10 and a["ticks_lost"] == 0
+    assert str(a["outcome"]).startswith("no summary.json yet")
+    assert a["sim_seconds"] == 24 * 3600.0  # the last memory sample's sim time
+    assert a["realtime_factor"] == 24 * 3600.0 / 48  # … over its wall time
+    assert main([str(d)]) == 0
+
+
+def test_a_killed_run_with_a_frame_missing_counts_it(tmp_path: Path) -> None:
+    d = _run_dir(tmp_path, 0.0)
+    (d / "summary.json").unlink()
+    lines = (d / "telemetry.csv").read_text().splitlines(keepends=True)
+    (d / "telemetry.csv").write_text("".join(ln for ln in lines
+                                             if not ln.startswith(f"{3 * 10**9},")))
+    a = analyse(d)  # no scenario.toml: frames of 1 s
+    assert a["frames"] == 10 and a["ticks_lost"] == 1
+    assert main([str(d)]) == 1
