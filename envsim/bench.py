@@ -218,9 +218,6 @@ def run_render() -> dict[str, object]:
             "shutter": shutter}
 
 
-LOOP_ALL_TARGET = 100.0  # the 10-sail lockstep bench with every device on, × real time
-
-
 def run_loop_all_devices(n_sails: int, duration_s: float,
                          progress: bool = False) -> dict[str, Any]:
     """The bench's loop benchmark with every device on every sail (the sensor issue asks
@@ -238,9 +235,9 @@ def run_loop_all_devices(n_sails: int, duration_s: float,
 
 
 def _loop_report(r: dict[str, Any]) -> str:
-    target = LOOP_ALL_TARGET if r["sails"] == 10 else None
+    target = r["target"]  # the sensor issue's, for 10 sails (hil.bench.LOOP_TARGETS_ALL)
     verdict = "" if target is None else (
-        f" (target ≥ {target:g}× for 10 sails: "
+        f" (target ≥ {target:g}×: "
         f"{'met' if r['realtime_factor'] >= target else 'NOT met'})")
     lines = [f"  loop, {r['sails']} sails with {', '.join(r['devices'])}: "
              f"{r['realtime_factor']:.1f}× real time, {r['wall_ms_per_frame']:.1f} ms per "
