@@ -21,8 +21,10 @@ Measures the virtual CAN bus with real processes on this machine:
 The whole bench in lockstep, every process real, for each sail count: simulated seconds
 per wall second, CPU per frame by process kind, the wall time the arbiters waited for
 answers and, with the ``basic`` devices (sun sensor, actuator, clock), the same frames in
-one process without zenoh. ``all`` puts every device on every sail (LED array, stereo rig
-and shutter bank too, used as the sensor scenarios use them).
+one process without zenoh. Beside them, the floor that messaging sets: a zenoh round trip
+between a router process (as the arbiter's) and a client process that answers at once,
+times the lockstep rounds a frame takes. ``all`` puts every device on every sail (LED
+array, stereo rig and shutter bank too, used as the sensor scenarios use them).
 
 Numbers depend on the machine and on whatever else runs on it; the load average is
 reported with them.
@@ -182,6 +184,93 @@ def _router_main(args: argparse.Namespace) -> int:
         pass
     session.close()
     return 0
+
+
+def _echo_main(args: argparse.Namespace) -> int:
+    """A zenoh client that answers every ping at once, on zenoh's receiving thread as the
+    bench's nodes do (the round-trip reference of the loop benchmark)."""
+    import signal
+
+    import zenoh
+
+    from envsim.wire import key, zenoh_config
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    session = zenoh.open(zenoh_config(connect=[args.endpoint], mode="client"))
+    pub = session.declare_publisher(key(args.run, "bench", "pong"), express=True)
+    def answer(sample: zenoh.Sample) -> None:
+        pub.put(sample.payload.to_bytes())
+
+    sub = session.declare_subscriber(key(args.run, "bench", "ping"),
+                                     zenoh.handlers.Callback(answer, indirect=False))
+    print("READY", flush=True)
+    while not stop.wait(1.0):
+        pass
+    sub.undeclare()
+    session.close()
+    return 0
+
+
+def zenoh_round_trip_us(n: int = 2000) -> dict[str, float]:
+    """Round trips between this process, hosting a zenoh router as the arbiter does, and a
+    client process that answers at once: the messaging a lockstep round costs with no work
+    in it (the arbiter sends, a node answers). Each ping goes out from zenoh's receiving
+    thread as the previous pong arrives, as the arbiter runs its rounds. µs, p50/p99."""
+    import zenoh
+
+    from envsim.wire import free_tcp_port, key, loopback_endpoint, new_run_id, zenoh_config
+
+    endpoint, run = loopback_endpoint(free_tcp_port()), new_run_id()
+    session = zenoh.open(zenoh_config(listen=[endpoint], mode="router"))
+    proc = subprocess.Popen([sys.executable, "-m", "hil.bench", "_echo", "--endpoint",
+                             endpoint, "--run", run], stdout=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL)
+    rtt_ns = np.zeros(n, dtype=np.int64)
+    cond = threading.Condition()
+    state = {"next": 0, "sent_ns": 0, "done": False}
+    try:
+        _readline(proc, "READY")
+        pub = session.declare_publisher(key(run, "bench", "ping"), express=True)
+
+        def on_pong(sample: Any) -> None:
+            seq = struct.unpack("<q", sample.payload.to_bytes())[0]
+            now = time.perf_counter_ns()
+            with cond:
+                if seq < 0:  # a warm-up ping's answer: the route is up, start measuring
+                    if state["next"] == 0 and not state["sent_ns"]:
+                        state["sent_ns"] = time.perf_counter_ns()
+                        pub.put(struct.pack("<q", 0))
+                    return
+                if seq != state["next"]:
+                    return
+                rtt_ns[seq] = now - int(state["sent_ns"])
+                state["next"] = seq + 1
+                if seq + 1 == n:
+                    state["done"] = True
+                    cond.notify_all()
+                    return
+                state["sent_ns"] = time.perf_counter_ns()
+            pub.put(struct.pack("<q", seq + 1))
+
+        sub = session.declare_subscriber(key(run, "bench", "pong"),
+                                         zenoh.handlers.Callback(on_pong, indirect=False))
+        guard = time.monotonic() + _GUARD_S
+        with cond:
+            while not state["done"]:
+                if time.monotonic() > guard:
+                    raise RuntimeError(f"zenoh round trips: {state['next']} of {n} in "
+                                       f"{_GUARD_S:.0f} s")
+                if not state["sent_ns"]:
+                    pub.put(struct.pack("<q", -1))  # until the echo's subscription is routed
+                cond.wait(0.05)
+        sub.undeclare()
+    finally:
+        _stop(proc)
+        session.close()
+    us = rtt_ns / 1e3
+    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)),
+            "n": float(n)}
 
 
 # -- orchestration --------------------------------------------------------------------------
@@ -581,12 +670,14 @@ def loop_figures(n_sails: int, duration_s: float, workdir: Path,
 def _loop_bench(args: argparse.Namespace) -> int:
     import tempfile
 
+    rtt = zenoh_round_trip_us()  # before the runs, on the machine as they find it
     results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="hil-loop-") as tmp:
         for n in (int(x) for x in args.sails.split(",")):
             results.append(loop_figures(n, args.duration, Path(tmp), args.devices))
     if args.json:
-        print(json.dumps({"loop": results, "references": REFERENCES}, indent=1))
+        print(json.dumps({"loop": results, "zenoh_round_trip_us": rtt,
+                          "references": REFERENCES}, indent=1))
         return 0
     print("hil bench loop: lockstep, every process real (world, devices, buses, flight "
           f"software); {os.cpu_count()} CPUs; devices per sail: "
@@ -615,6 +706,13 @@ def _loop_bench(args: argparse.Namespace) -> int:
               f"per frame ({ip['realtime_factor']:.0f}× real time):")
         for stage, ms in ip["stage_ms_per_frame"].items():
             print(f"        {ms:8.3f} ms  {stage}")
+    rounds = results[0]["rounds_per_frame_per_bus"] if results else 0.0
+    floor_ms = rounds * rtt["p50_us"] / 1e3
+    print(f"  zenoh round trip between the arbiter's router process and a client process "
+          f"that answers at once (a lockstep round with no work in it): p50 "
+          f"{rtt['p50_us']:.0f} µs, p99 {rtt['p99_us']:.0f} µs; {rounds:.1f} rounds a frame "
+          f"cost a bus at least {floor_ms:.2f} ms"
+          + (f" (≤ {1e3 / floor_ms:.0f}× from the rounds alone)" if floor_ms > 0 else ""))
     print(f"  references: {REFERENCES}")
     return 0
 
@@ -645,6 +743,10 @@ def main(argv: list[str] | None = None) -> int:
         n.add_argument(opt, type=int, required=True)
     n.add_argument("--rate", type=float, required=True)
     n.set_defaults(func=_node_main)
+    e = sub.add_parser("_echo", help=argparse.SUPPRESS)
+    for opt in ("--endpoint", "--run"):
+        e.add_argument(opt, required=True)
+    e.set_defaults(func=_echo_main)
     r = sub.add_parser("_router", help=argparse.SUPPRESS)
     r.add_argument("--endpoint", required=True)
     r.set_defaults(func=_router_main)

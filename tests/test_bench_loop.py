@@ -1,5 +1,6 @@
-"""The loop benchmark's scenarios (``python -m hil.bench loop --devices basic|all``), and one
-short run of it with every device on, every process real."""
+"""The loop benchmark's scenarios (``python -m hil.bench loop --devices basic|all``), one
+short run of it with every device on, every process real, and its zenoh round-trip
+reference."""
 
 from __future__ import annotations
 
@@ -8,7 +9,13 @@ from pathlib import Path
 
 import pytest
 
-from hil.bench import LOOP_DEVICES, _cpu_by_stage, _loop_scenario, loop_figures
+from hil.bench import (
+    LOOP_DEVICES,
+    _cpu_by_stage,
+    _loop_scenario,
+    loop_figures,
+    zenoh_round_trip_us,
+)
 from hil.scenario import DEVICE_KINDS, load
 
 AU_M = 149_597_870_000.0
@@ -67,3 +74,11 @@ def test_the_all_devices_loop_runs_every_device_process(tmp_path: Path) -> None:
                   "device: sun sensor", "device: attitude actuator", "device: sail clock"):
         assert r["cpu_ms_per_frame"][label] > 0.0, label
     assert r["realtime_factor"] > 0.0
+
+
+@pytest.mark.system
+def test_the_round_trip_reference_measures_every_ping() -> None:
+    rtt = zenoh_round_trip_us(200)
+    assert rtt["n"] == 200
+    # a round trip through the loopback takes some µs, and never less than nothing
+    assert 1.0 < rtt["p50_us"] <= rtt["p99_us"] < 5e6
