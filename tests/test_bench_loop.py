@@ -82,3 +82,30 @@ def test_the_round_trip_reference_measures_every_ping() -> None:
     assert rtt["n"] == 200
     # a round trip through the loopback takes some µs, and never less than nothing
     assert 1.0 < rtt["p50_us"] <= rtt["p99_us"] < 5e6
+
+
+def _figures(sails: int, rate: float, target: float | None) -> dict[str, object]:
+    return {"sails": sails, "devices": list(LOOP_DEVICES["all"]), "realtime_factor": rate,
+            "wall_ms_per_frame": 1e3 / rate, "missed_deadlines": 0, "target": target,
+            "cpu_cores_used": 1.9, "others_busy": 0.01,
+            "cpu_ms_per_frame": {"world (physics, rendering, truth)": 50.0,
+                                 "device: stereo camera rig": 80.0}}
+
+
+def test_the_render_benchmark_judges_the_all_devices_loop_by_its_target() -> None:
+    from envsim.bench import _loop_report
+
+    text = _loop_report(_figures(10, 3.5, 100.0))
+    assert "3.5× real time" in text and "(target ≥ 100×: NOT met)" in text
+    assert text.index("stereo camera rig") < text.index("world")  # the costliest first
+    assert "(target ≥ 100×: met)" in _loop_report(_figures(10, 120.0, 100.0))
+    assert "target" not in _loop_report(_figures(2, 8.0, None))
+
+
+def test_the_render_benchmark_refuses_an_empty_loop(capsys: pytest.CaptureFixture[str]) -> None:
+    from envsim.bench import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["render", "--loop-sails", "0"])
+    assert exc.value.code == 2
+    assert "--loop-sails must be ≥ 1" in capsys.readouterr().err
