@@ -284,4 +284,6 @@ def _render_report(res: dict[str, object]) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from envsim.cli import pipe_safe
+
+    sys.exit(pipe_safe(main))

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
 
 from envsim import EnvsimError
@@ -208,8 +209,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def pipe_safe(main: Callable[[], int]) -> int:
+    """Run a command's ``main``; when the reader of its output goes away (``envsim table1
+    | head -1``), end quietly with status 1, Python's own for it, not with a traceback."""
+    try:
+        status = main()
+        sys.stdout.flush()  # what is still buffered fails here, inside the try
+        return status
+    except BrokenPipeError:
+        # The interpreter flushes stdout once more on its way out: let that go nowhere.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``envsim`` console script."""
+    return pipe_safe(lambda: _main(argv))
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))

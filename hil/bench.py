@@ -756,4 +756,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from envsim.cli import pipe_safe
+
+    sys.exit(pipe_safe(main))

@@ -584,7 +584,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``hil`` with ``argv`` (default: the process arguments); return the exit status."""
+    """Run ``hil`` with ``argv`` (default: the process arguments); return the exit status.
+    Output piped to a reader that stops early (``hil candump sail0 | head``) ends it
+    quietly with status 1."""
+    from envsim.cli import pipe_safe
+
+    return pipe_safe(lambda: _main(argv))
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "func"):
