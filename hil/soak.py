@@ -103,18 +103,18 @@ def _telemetry_rows(run_dir: Path) -> Counter[int]:
 def ticks_lost(run_dir: Path, summary: dict[str, object] | None = None) -> tuple[int, int]:
     """(frames expected, frames with a row for every body missing) from telemetry.
 
-    With no ``summary`` (a run still going, or killed before its end) the frames expected
-    are those from 0 to the last frame written, and that last frame does not count while
-    its rows are still coming."""
+    The frames expected are those from 0 to the last frame written, or the summary's count
+    if that is more. With no ``summary`` (a run still going, or killed before its end) the
+    last frame does not count while its rows are still coming."""
     rows = _telemetry_rows(run_dir)
     bodies = max(rows.values(), default=0)
-    if summary is not None:
-        frames = int(str(summary.get("frames") or 0))
-    else:
-        times = sorted(rows)
-        if times and rows[times[-1]] < bodies:
-            del rows[times.pop()]
-        frames = times[-1] // _frame_ns(run_dir) + 1 if times else 0
+    times = sorted(rows)
+    if summary is None and times and rows[times[-1]] < bodies:
+        del rows[times.pop()]
+    written = times[-1] // _frame_ns(run_dir) + 1 if times else 0  # frames 0 … last
+    # An interrupted run's summary counts the frames of the world's last status, which
+    # the telemetry of its last few frames may pass: expect whichever is more.
+    frames = max(written, int(str(summary.get("frames") or 0))) if summary else written
     full = sum(1 for n in rows.values() if n == bodies)
     return frames, frames - full
 

@@ -99,3 +99,14 @@ def test_a_killed_run_with_a_frame_missing_counts_it(tmp_path: Path) -> None:
     a = analyse(d)  # no scenario.toml: frames of 1 s
     assert a["frames"] == 10 and a["ticks_lost"] == 1
     assert main([str(d)]) == 1
+
+
+def test_an_interrupted_run_whose_telemetry_passed_its_summary_loses_nothing(
+        tmp_path: Path) -> None:
+    d = _run_dir(tmp_path, 0.0)
+    # Ctrl-C: the summary counts the frames of the world's last status (7); telemetry has 10
+    (d / "summary.json").write_text(json.dumps({"outcome": "interrupted", "sim_seconds": 7.0,
+                                                "realtime_factor": 50.0, "frames": 7}))
+    a = analyse(d)
+    assert a["frames"] == 10 and a["ticks_lost"] == 0
+    assert main([str(d)]) == 0
