@@ -58,7 +58,7 @@ EXIT_INTERNAL_ERROR = 70  # EX_SOFTWARE: a bug in the device logic ended the pro
 # Devices that act on the world other than by turning; the sun sensor joins them when its
 # config says it receives flashes (its flash timing is an effect).
 EFFECT_KINDS = ("led", "shutter", "stereo")
-CATCH_UP_POLL_S = 0.0005  # a TIME event does not wake recv(): poll while catching up
+CATCH_UP_POLL_S = 0.0005  # a bus without wait_bus_time_or_rx: poll while catching up
 CATCH_UP_LIMIT_S = 10.0
 
 
@@ -244,15 +244,22 @@ class DeviceProcess:
         wait = getattr(self.bus, "wait_bus_time", None)
         if not (self.lockstep and wait is not None and t_ns > 0):
             return
+        # Woken by frames or by the bus time, whichever comes (no polling); a bus without
+        # that wait is polled.
+        wait_either = getattr(self.bus, "wait_bus_time_or_rx", None)
         give_up = time.monotonic() + limit_s
         while not wait(t_ns, 0):
-            msg = self.bus.recv(timeout=CATCH_UP_POLL_S)
-            if msg is not None:
-                if not msg.is_error_frame:
-                    self.on_frame(msg)
-            elif time.monotonic() > give_up:
+            left = give_up - time.monotonic()
+            if left <= 0:
                 self.catch_up_timeouts += 1  # the bus never got there: counted, go on
                 break
+            if wait_either is not None:
+                wait_either(t_ns, left)
+                self.take_queued()
+                continue
+            msg = self.bus.recv(timeout=CATCH_UP_POLL_S)
+            if msg is not None and not msg.is_error_frame:
+                self.on_frame(msg)
         self.take_queued()
 
     def take_queued(self) -> None:

@@ -277,6 +277,7 @@ class HilBus(can.BusABC):
         self._barriers: dict[str, threading.Event] = {}
         self._refused = False
         self._time_cond = threading.Condition()
+        self._rx_waiters = 0  # threads in wait_bus_time_or_rx(): frames queued wake them
         self._rx_lock = threading.Lock()
         self._rx_queue: deque[tuple[can.Message, int]] = deque()  # (message, t_end_ns)
         # Lockstep bookkeeping (see lockstep_ready and the module docstring).
@@ -572,6 +573,9 @@ class HilBus(can.BusABC):
         q.extend(msgs)
         if was_empty and not self._closed:
             os.write(self._wfd, b"\x01")  # the pipe holds one byte while q is non-empty
+            if self._rx_waiters:
+                with self._time_cond:
+                    self._time_cond.notify_all()
 
     def _on_arbiter_token(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.DELETE or not self._arbiter_alive or self._closed:
@@ -727,6 +731,30 @@ class HilBus(can.BusABC):
         with self._time_cond:
             return self._time_cond.wait_for(lambda: self._time_event_ns >= t_ns, timeout)
 
+    def wait_bus_time_or_rx(self, t_ns: int, timeout: float | None = None) -> bool:
+        """Block until frames are queued for ``recv`` or a lockstep ``TIME`` event says bus
+        time reached ``t_ns``; True if bus time did.
+
+        For a node catching up to a bus time: it must take the frames delivered on the way
+        there, and wait with no wake-up between them. Waiting with nothing queued, it is
+        caught up, as in ``recv()``.
+        """
+        if self._route == ROUTE_OWN and not (self._subscribed and self._subscribed.want_time):
+            self._subscribe(self._sub_filters, want_time=True)
+        with self._rx_lock:
+            if not self._rx_queue:
+                self._app_waiting = True
+                self._report_idle_locked()
+        q = self._rx_queue
+        with self._time_cond:
+            self._rx_waiters += 1
+            try:
+                self._time_cond.wait_for(
+                    lambda: self._time_event_ns >= t_ns or bool(q) or self._closed, timeout)
+            finally:
+                self._rx_waiters -= 1
+            return self._time_event_ns >= t_ns
+
     def shutdown(self) -> None:
         """Detach from the bus, close the zenoh session and the pipe (idempotent)."""
         if self._is_shutdown:
@@ -742,6 +770,8 @@ class HilBus(can.BusABC):
             self._closed = True
             with contextlib.suppress(OSError):
                 os.write(self._wfd, b"\x01")  # wake any recv() blocked in select
+            with self._time_cond:
+                self._time_cond.notify_all()  # and any wait for bus time
         for ent in reversed(self._entities):  # token first: the arbiter detaches us
             with contextlib.suppress(zenoh.ZError):
                 ent.undeclare()
