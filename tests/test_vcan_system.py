@@ -11,6 +11,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -204,6 +205,52 @@ def test_lockstep_delivers_only_as_sim_time_advances(
     assert counts[-1] == n, "none dropped"
     assert [m.data[0] for m in got] == list(range(n))
     assert all(a.timestamp < b.timestamp for a, b in itertools.pairwise(got))
+
+
+def test_a_node_catching_up_wakes_for_frames_and_for_bus_time_not_by_polling(
+    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any]
+) -> None:
+    # How a device catches up to a frame's end: wait for frames or the time, take what is
+    # queued, again. Every wake-up must bring frames or the time (no timeout: no polling).
+    arb = arbiter_factory(["sail0"], mode="lockstep", extra=["--frame-ms", "1"])
+    sender, receiver = bus_on(arb), bus_on(arb)
+    n = 20
+    for i in range(n):
+        sender.send(can.Message(arbitration_id=0x100, data=bytes([i] * 8),
+                                is_extended_id=False))
+    assert sender.query_stats()["frames_submitted"] == n
+    session = arb.session()
+    got: list[can.Message] = []
+    wakes = empty_wakes = 0
+    for t_ns in (0, 1_000_000, 2_000_000):
+        session.put(clock_key(arb.run), ClockTick(t_ns).pack())
+        end = t_ns + 1_000_000
+        while not receiver.wait_bus_time(end, timeout=0):
+            reached = receiver.wait_bus_time_or_rx(end, timeout=GUARD_S)
+            wakes += 1
+            taken = 0
+            while (m := receiver.recv(timeout=0)) is not None:
+                assert m.timestamp < end / 1e9, "nothing is delivered ahead of sim time"
+                got.append(m)
+                taken += 1
+            empty_wakes += not (taken or reached)
+        while (m := receiver.recv(timeout=0)) is not None:  # delivered with the TIME event
+            got.append(m)
+    assert [m.data[0] for m in got] == list(range(n)), "every frame, in order"
+    assert empty_wakes == 0, f"{empty_wakes} of {wakes} wake-ups brought nothing"
+
+    # A waiter is woken by the bus closing, not left to its timeout.
+    done = threading.Event()
+
+    def wait_far() -> None:
+        receiver.wait_bus_time_or_rx(10**18, timeout=GUARD_S)
+        done.set()
+
+    waiter = threading.Thread(target=wait_far)
+    waiter.start()
+    receiver.shutdown()
+    assert done.wait(GUARD_S / 2), "shutdown woke the waiter"
+    waiter.join()
 
 
 # -- tools ----------------------------------------------------------------------------------
