@@ -574,7 +574,9 @@ COMMANDS: list[Command] = [
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``hil`` parser with one subparser per row of :data:`COMMANDS`."""
-    parser = argparse.ArgumentParser(prog="hil", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="hil", description="ants-hil: a hardware-in-the-loop bench for the flight "
+        "software of solar-sail swarms. `hil COMMAND --help` for each command.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for cmd in COMMANDS:
         p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
