@@ -170,6 +170,12 @@ def test_nodes_notice_when_the_arbiter_goes(
         bus.send(can.Message(arbitration_id=0x1, data=b"", is_extended_id=False))
 
 
+def send_numbered(bus: Any, n: int) -> None:
+    """Queue n 8-byte frames on id 0x100, frame i filled with byte i."""
+    for i in range(n):
+        bus.send(can.Message(arbitration_id=0x100, data=bytes([i] * 8), is_extended_id=False))
+
+
 def test_lockstep_delivers_only_as_sim_time_advances(
     arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any]
 ) -> None:
@@ -177,9 +183,7 @@ def test_lockstep_delivers_only_as_sim_time_advances(
     arb = arbiter_factory(["sail0"], mode="lockstep", extra=["--frame-ms", "1"])
     sender, receiver = bus_on(arb), bus_on(arb)
     n = 50
-    for i in range(n):
-        sender.send(can.Message(arbitration_id=0x100, data=bytes([i] * 8),
-                                is_extended_id=False))
+    send_numbered(sender, n)
     stats = sender.query_stats()
     assert stats["frames_submitted"] == n
     assert stats["frames_delivered"] == 0, "no sim time has passed"
@@ -215,9 +219,7 @@ def test_a_node_catching_up_wakes_for_frames_and_for_bus_time_not_by_polling(
     arb = arbiter_factory(["sail0"], mode="lockstep", extra=["--frame-ms", "1"])
     sender, receiver = bus_on(arb), bus_on(arb)
     n = 20
-    for i in range(n):
-        sender.send(can.Message(arbitration_id=0x100, data=bytes([i] * 8),
-                                is_extended_id=False))
+    send_numbered(sender, n)
     assert sender.query_stats()["frames_submitted"] == n
     session = arb.session()
     got: list[can.Message] = []
