@@ -13,8 +13,12 @@ and writes one row per fault to ``campaign.csv`` and ``campaign.md``:
 - *health*: the flags raised (a fault that is tolerated is told there, with no mode change);
 - *recovered*: detected, and back in the mode it had before, with the health flags it had
   before, by the end of the run;
-- *frames_lost*: the reference run's frames on the sail's bus minus this run's (negative:
-  the fault added frames — duplicates, babble, retransmissions);
+- *frames_lost*: frames of the reference run missing from this one, counted per CAN id on
+  the sail's bus (the candump log): for each id, how many fewer this run has, summed (which
+  ids in *lost_by_id*, ``ID:count``, hex); plus the frames that went on the wire but that a
+  ``drop`` fault hid from every receiver (the arbiter's count);
+- *frames_added*: the same the other way (duplicates, babble, retransmissions, a flight
+  software's extra commands), so that frames a fault adds do not hide those it takes away;
 - *ticks_lost*: world frames missing from ``telemetry.csv`` (target: 0 whatever the fault).
 """
 
@@ -24,6 +28,7 @@ import csv
 import json
 import sys
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -49,6 +54,8 @@ class Row:
     health: str
     recovered: bool | None
     frames_lost: int
+    frames_added: int
+    lost_by_id: str
     ticks_lost: int
     missed_deadlines: int
     wall_s: float
@@ -69,6 +76,37 @@ def with_fault(sc: Scenario, table: dict[str, Any] | None) -> Scenario:
     out = validate(doc, sc.source)
     out.overrides = list(sc.overrides)
     return out
+
+
+CAN_ERR_FLAG = 0x20000000  # an error frame's id in a candump log (SocketCAN's flag)
+
+
+def frames_by_id(log: Path) -> Counter[int]:
+    """Data and remote frames per CAN id in a candump log (error frames left out; no log,
+    none)."""
+    counts: Counter[int] = Counter()
+    if not log.exists():
+        return counts
+    with log.open() as fh:
+        for line in fh:
+            parts = line.split()
+            if len(parts) < 3 or "#" not in parts[2]:
+                continue
+            try:
+                ident = int(parts[2].split("#", 1)[0], 16)
+            except ValueError:
+                continue
+            if not ident & CAN_ERR_FLAG:
+                counts[ident] += 1
+    return counts
+
+
+def compare_frames(ref: Counter[int], run: Counter[int]) -> tuple[int, int, str]:
+    """(frames lost, frames added, the lost per id as ``"240:6 704:6"``) of ``run`` against
+    ``ref``, id by id."""
+    lost = {i: ref[i] - run[i] for i in sorted(ref) if ref[i] > run[i]}
+    added = sum(run[i] - ref[i] for i in run if run[i] > ref[i])
+    return sum(lost.values()), added, " ".join(f"{i:03X}:{n}" for i, n in lost.items())
 
 
 def _analyse(run_dir: Path, sail: str, start_s: float, frame_ns: int, duration_s: float
@@ -111,7 +149,8 @@ def _analyse(run_dir: Path, sail: str, start_s: float, frame_ns: int, duration_s
             "detection_s": None if first is None else round(first - start_s, 3),
             "mode_during": change[1] if change else mode_before,
             "health": ", ".join(names), "recovered": recovered,
-            "frames": int(summary["buses"].get(sail, {}).get("frames") or 0),
+            "frames": frames_by_id(run_dir / "can" / f"{sail}.log"),
+            "dropped": int(summary["buses"].get(sail, {}).get("frames_dropped") or 0),
             "ticks_lost": expected - len(ticks), "outcome": summary["outcome"],
             "missed_deadlines": int(summary.get("missed_deadlines") or 0)}
 
@@ -156,8 +195,10 @@ def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
         det = f"detected after {r.detection_s:.3f} s ({how})" if r.detected \
             else "not detected"
         rec = {True: "recovered", False: "NOT recovered", None: ""}[r.recovered]
-        log.write(f"[{i:2d}/{len(entries)}] {e.name:<18} {r.outcome:<8} {det}; {rec} "
-                  f"frames lost {r.frames_lost}, ticks lost {r.ticks_lost} "
+        log.write(f"[{i:2d}/{len(entries)}] {e.name:<18} {r.outcome:<8} {det}; "
+                  f"{rec + '; ' if rec else ''}"
+                  f"frames lost {r.frames_lost} (added {r.frames_added}), "
+                  f"ticks lost {r.ticks_lost} "
                   f"({r.wall_s:.1f} s)\n")
         log.flush()
     write_tables(out, rows)
@@ -174,9 +215,10 @@ def _one(base: Scenario, e: CatalogueEntry, out: Path, sail: str, start_s: float
     w0 = time.monotonic()
     Run(sc, run_dir, progress=_Quiet()).execute()
     a = _analyse(run_dir, sail, start_s, frame_ns, duration_s)
+    lost, added, by_id = compare_frames(ref["frames"], a["frames"])
     return Row(e.name, e.table["kind"], a["outcome"], a["detected"], a["detection_s"],
                a["mode_before"], a["mode_during"], a["health"], a["recovered"],
-               ref["frames"] - a["frames"], a["ticks_lost"], a["missed_deadlines"],
+               lost + a["dropped"], added, by_id, a["ticks_lost"], a["missed_deadlines"],
                round(time.monotonic() - w0, 1))
 
 
@@ -189,14 +231,15 @@ def write_tables(out: Path, rows: list[Row]) -> None:
         for r in rows:
             w.writerow(asdict(r))
     lines = ["| fault | detected | detection (sim s) | mode | health | recovered | "
-             "frames lost | ticks lost | run |", "|---|---|---|---|---|---|---|---|---|"]
+             "frames lost | frames added | ticks lost | run |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r.fault} | {'yes' if r.detected else 'no'} | "
             f"{'' if r.detection_s is None else f'{r.detection_s:.3f}'} | "
             f"{r.mode_before} → {r.mode_during} | {r.health or '—'} | "
             f"{'—' if r.recovered is None else ('yes' if r.recovered else 'no')} | "
-            f"{r.frames_lost} | {r.ticks_lost} | {r.outcome} |")
+            f"{r.frames_lost} | {r.frames_added} | {r.ticks_lost} | {r.outcome} |")
     (out / "campaign.md").write_text("\n".join(lines) + "\n")
 
 

@@ -1426,6 +1426,7 @@ class Run(Launcher):
                     "bus_load_mean": int(st.get("busy_ns") or 0) / (secs * 1e9) if secs else 0.0,
                     "bus_load_max": float(st.get("load_max") or 0.0),
                     "frames_delivered": st.get("frames_delivered"),
+                    "frames_dropped": st.get("frames_dropped"),  # hidden by a drop fault
                     "rejected_total": st.get("rejected_total"),
                     "error_frames": st.get("error_frames"),
                     "missed_barriers": st.get("missed_barriers"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import cantools
 import pytest
 
 from hil.cli import main as hil_main
@@ -15,19 +16,33 @@ pytestmark = pytest.mark.system
 def test_campaign_of_two_faults_writes_its_tables(tmp_path: Path,
                                                   capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "camp"
-    status = hil_main(["campaign", "scenarios/single-sail.toml", "--faults", "dead,no_turn",
+    status = hil_main(["campaign", "scenarios/single-sail.toml", "--faults", "dead,no_turn,drop",
                        "--out", str(out), "--set", "sail.0.theta_deg=-35.3",
                        "--set", "run.deadline_ms=1500", "--start-s", "10", "--fault-s", "6",
                        "--duration-s", "22"])
     assert status == 0
     err = capsys.readouterr().err
-    assert "[ 1/2] dead" in err and "[ 2/2] no_turn" in err
+    assert "[ 1/3] dead" in err and "[ 2/3] no_turn" in err
     rows = {r["fault"]: r for r in csv.DictReader((out / "campaign.csv").open())}
     dead = rows["dead"]
     # silent sun sensor: SEARCH once its record is stale (1.5 cycles), then SAFE
     assert dead["detected"] == "True" and dead["mode_before"] == "HOLD"
     assert 0.9 < float(dead["detection_s"]) <= 4.0 and dead["recovered"] == "True"
-    assert int(dead["ticks_lost"]) == 0 and int(dead["frames_lost"]) > 0
+    assert int(dead["ticks_lost"]) == 0
+    # A dead sensor sends none of its messages for the 6 s: per the DBC's cycle times,
+    # each that it sends in the run without faults.
+    db = cantools.database.load_file("devices/ants_sail.dbc")
+    sent = {line.split()[2].split("#")[0]
+            for line in (out / "reference" / "can" / "sail0.log").read_text().splitlines()}
+    sensor = {m.frame_id: 6000 // m.cycle_time for m in db.messages
+              if m.senders == ["SUNSENSOR"] and m.cycle_time and f"{m.frame_id:03X}" in sent}
+    assert len(sensor) >= 3, "the sun sensor's record, status and heartbeat"
+    lost = dict(item.split(":") for item in dead["lost_by_id"].split())
+    for ident, n in sensor.items():
+        assert int(lost[f"{ident:03X}"]) == n, (hex(ident), dead["lost_by_id"])
+    # A drop hides the sun record (2 frames a second) from every receiver: on the wire,
+    # so not missing from the log, but lost all the same.
+    assert int(rows["drop"]["frames_lost"]) >= 12, rows["drop"]
     # on target, no turning is commanded: a turning that does not happen goes unseen
     assert rows["no_turn"]["detected"] == "False" and rows["no_turn"]["ticks_lost"] == "0"
     md = (out / "campaign.md").read_text()

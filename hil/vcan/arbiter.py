@@ -875,6 +875,7 @@ class _Bus:
                 "ticks": self.clock.ticks,
                 "ticks_rejected": self.clock.ticks_rejected,
                 "frames_delivered": s.frames_delivered,
+                "frames_dropped": s.frames_dropped,
                 "deliveries_published": self.deliveries_published,
                 "rx_messages_published": self.rx_messages_published,
                 "frames_submitted": sum(c.submitted for c in self.counters.values()),
