@@ -596,6 +596,13 @@ class _Mailbox:
         return out
 
 
+def _late(t_ns: int, deadline_ms: float, waited_for: list[str]) -> None:
+    """Say on stderr (the run's logs/world.log) which answers a missed deadline lacked."""
+    print(f"world: frame at {t_ns / 1e9:.3f} s: deadline ({deadline_ms:g} ms of wall time) "
+          f"missed waiting for {', '.join(waited_for) or 'nothing'}", file=sys.stderr,
+          flush=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m envsim.world CONFIG.json``."""
     import zenoh
@@ -747,6 +754,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         left = deadline - time.monotonic()
                         if left <= 0:
                             missed += 1
+                            _late(t, cfg.deadline_ms, [f"{s} {k}" for s, k in effect_devices
+                                                       if box.done.get((s, k), -1) < t])
                             break
                         box.cond.wait(left)
             for sail, kind, payload in box.take_effects():
@@ -794,6 +803,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         left = deadline - time.monotonic()
                         if left <= 0:
                             missed += 1
+                            _late(t, cfg.deadline_ms, [f"{cfg.sails[i].name} actuator"
+                                                       for i in actuated
+                                                       if cfg.sails[i].name not in got])
                             break
                         box.cond.wait(left)
                     acts = box.by_frame.pop(t, {})

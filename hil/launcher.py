@@ -555,6 +555,7 @@ class Run(Launcher):
         self.can_listeners = []
         self.event_listeners: list[Callable[[dict[str, Any]], None]] = []
         self.world_status: Any = None
+        self._missed_seen = 0  # the world's missed deadlines logged as events so far
         self.truth_by_time: dict[int, Any] = {}
         # The flight software's estimates against truth, as running sums (a month-long run
         # must not keep every error: a soak found the launcher growing 1 MiB per sim hour).
@@ -846,6 +847,12 @@ class Run(Launcher):
             return
         self.recorder.truth(t)
         self.last_sim_ns = t.sim_time_ns
+        if t.missed_deadlines > self._missed_seen:
+            # The frame at t waited out its deadline (logs/world.log says for whom).
+            self.events("deadline_missed", sim_time_ns=t.sim_time_ns,
+                        missed=t.missed_deadlines - self._missed_seen,
+                        total=t.missed_deadlines)
+            self._missed_seen = t.missed_deadlines
         with self._match_lock:
             self.truth_by_time[t.sim_time_ns] = t
             # keep a bounded window: estimates refer to the last few frames only
