@@ -743,6 +743,7 @@ class Run(Launcher):
             c = self._live_child(name)
             if c is not None:
                 _signal(c.popen.pid, signal.SIGSTOP if begin else signal.SIGCONT)
+                self._tell_arbiter_paused(c, begin)
                 self.events("process_paused" if begin else "process_resumed", name=name,
                             pid=c.popen.pid, sim_time_ns=t)
             return
@@ -760,6 +761,20 @@ class Run(Launcher):
         due = self._restart_due(f)
         if due is not None:
             self._restarts.append((due, name, t))
+
+    def _tell_arbiter_paused(self, c: Child, paused: bool) -> None:
+        """A stopped node on a bench bus: its arbiter must not wait for it (see
+        hil.vcan.arbiter, ``_on_pause``); a node on another bus has no arbiter to tell."""
+        import zenoh
+
+        from hil.vcan.wire import pack_pause, pause_key
+
+        bus = c.proc.config.get("bus")
+        if self.session is None or not isinstance(bus, dict) or bus.get("interface") != "hil":
+            return
+        self.session.put(pause_key(self.run_id, str(bus["channel"])),
+                         pack_pause(str(bus["node"]), paused),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _restart_policy(self, c: Child) -> bool:
         for sail in self.sc.sails:

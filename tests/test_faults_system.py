@@ -36,6 +36,7 @@ from hil.scenario import load
 
 pytestmark = pytest.mark.system
 DETECTION_BOUND_S = 3 * 1.0 + 1.0
+NS = 1_000_000_000
 SCENARIO = """
 [run]
 name = "faults"
@@ -242,3 +243,64 @@ def test_a_frame_without_a_command_is_none_at_its_end_not_at_a_deadline(tmp_path
     assert any(turning[k] for k in range(16, 20))  # and turning again once it clears
     for name in ("telemetry.csv", "can/sail0.log"):
         assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
+
+
+PAUSES = """
+[run]
+name = "pauses"
+duration_s = 18
+seed = 5
+deadline_ms = 300
+[[ball]]
+name = "ball"
+[[sail]]
+name = "sail0"
+theta_deg = -30.0
+[sail.fsw]
+behaviour = "hold-theta"
+theta_deg = -35.3
+[outputs]
+report = false
+[[fault]]
+kind = "pause"
+sail = "sail0"
+process = "sunsensor"
+start_s = 4
+end_s = 8
+[[fault]]
+kind = "pause"
+sail = "sail0"
+process = "actuator"
+start_s = 11
+end_s = 13
+"""
+
+
+def test_a_stopped_device_holds_up_only_the_answers_the_world_waits_for(
+        tmp_path: Path) -> None:
+    """SIGSTOP on the sun sensor (4 … 8 s): the bench tells its bus's arbiter, which goes
+    on without the stopped node's answers and past its last promise, so no frame waits out
+    the world's deadline. SIGSTOP on the actuator (11 … 13 s): the world waits for its
+    turnings, which cannot come, so those frames miss their deadline; each miss is an
+    event at its frame's sim time, and the world's log says what it waited for."""
+    (tmp_path / "s.toml").write_text(PAUSES)
+    out = tmp_path / "run"
+    b = Bench(Run(load(tmp_path / "s.toml"), out))
+    try:
+        assert b.wait_done() == 0
+    finally:
+        b.stop()
+        b.run.stop_all()
+    s = json.loads((out / "summary.json").read_text())
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    assert [e["name"] for e in events if e["event"] == "process_paused"] == [
+        "sail0-sunsensor", "sail0-actuator"]
+    missed = [e for e in events if e["event"] == "deadline_missed"]
+    assert s["missed_deadlines"] == sum(e["missed"] for e in missed) >= 1
+    assert all(11 * NS <= e["sim_time_ns"] <= 13 * NS for e in missed), missed
+    assert "missed waiting for sail0 actuator" in (out / "logs" / "world.log").read_text()
+    rows = [r for r in csv.DictReader((out / "telemetry.csv").open()) if r["body"] == "sail0"]
+    assert len(rows) == 18, "a row every tick"
+    # the sun record stopped while the sensor was: the flight software saw it
+    modes = [(e["sim_time_ns"], e["mode_name"]) for e in events if e["event"] == "mode"]
+    assert any(4 * NS < t <= 9 * NS and m != "HOLD" for t, m in modes), modes

@@ -20,7 +20,7 @@ import can
 import pytest
 
 from envsim.wire import ClockTick, clock_key
-from hil.vcan.wire import TxBatch
+from hil.vcan.wire import TxBatch, pack_pause, pause_key
 from hil.vcan.wire_model import Frame
 
 if TYPE_CHECKING:
@@ -253,6 +253,42 @@ def test_a_node_catching_up_wakes_for_frames_and_for_bus_time_not_by_polling(
     receiver.shutdown()
     assert done.wait(GUARD_S / 2), "shutdown woke the waiter"
     waiter.join()
+
+
+def test_a_stopped_node_the_bench_names_is_not_waited_for(
+    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any]
+) -> None:
+    # "b" takes every frame but never answers, as a process under SIGSTOP. Named paused,
+    # the wire runs to the frame's end without it; continued (and still silent), the
+    # arbiter waits for it again, until the barrier deadline passes it over.
+    arb = arbiter_factory(["sail0"], mode="lockstep",
+                          extra=["--frame-ms", "1", "--barrier-deadline", "1"])
+    sender, receiver = bus_on(arb, node="a"), bus_on(arb, node="r")
+    stopped = bus_on(arb, node="b")
+    session = arb.session()
+
+    def notice(payload: bytes, paused: list[str]) -> dict[str, Any]:
+        session.put(pause_key(arb.run, "sail0"), payload)
+        for _ in range(1000):  # another session's put: ask until it has been taken
+            if (stats := receiver.query_stats())["paused_nodes"] == paused:
+                return stats
+        raise AssertionError(f"the arbiter never had {paused} paused")
+
+    session.put(pause_key(arb.run, "sail0"), b"{not json")
+    assert notice(pack_pause("b", True), ["b"])["malformed_payloads"] == 1
+    for t_ns, paused in ((0, True), (1_000_000, False)):
+        if not paused:
+            notice(pack_pause("b", False), [])
+        send_numbered(sender, 3)
+        session.put(clock_key(arb.run), ClockTick(t_ns).pack())
+        end = t_ns + 1_000_000
+        while not receiver.wait_bus_time(end, timeout=0):
+            receiver.wait_bus_time_or_rx(end, timeout=GUARD_S)
+            while receiver.recv(timeout=0) is not None:
+                pass
+        missed = receiver.query_stats()["missed_barriers"]
+        assert missed == 0 if paused else missed >= 1, (paused, missed)
+    assert stopped.recv(timeout=0) is not None, "the stopped node was sent the frames"
 
 
 # -- tools ----------------------------------------------------------------------------------

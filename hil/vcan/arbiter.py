@@ -38,7 +38,10 @@ refuses) per node and per reason. It serves those counters, the bus load per sec
 the fault log as JSON on ``ants/<run>/can/<ch>/stats``, published every
 ``stats_period_s`` and answered to queries. Fault rules (JSON, see
 :func:`hil.vcan.wire.pack_fault_rule`) put on ``ants/<run>/can/<ch>/fault`` are installed
-in the wire model. A node's ``Barrier`` message is answered (``BARRIER`` event) once
+in the wire model. A pause notice on ``ants/<run>/can/<ch>/pause`` (JSON, see
+:func:`hil.vcan.wire.pack_pause`; the launcher sends one when it stops or continues a
+node's process) takes a node out of the lockstep rounds while it is stopped. A node's
+``Barrier`` message is answered (``BARRIER`` event) once
 everything the node sent before it has been taken, so ``HilBus.query_stats`` sends one
 first and its answer counts the node's frames.
 
@@ -107,10 +110,12 @@ from hil.vcan.wire import (
     pack_rx_batch,
     pack_stats,
     parse_node_token,
+    pause_key,
     rx_key,
     stats_key,
     tx_wildcard,
     unpack_fault_rule,
+    unpack_pause,
     unpack_tx_at,
 )
 from hil.vcan.wire_model import Delivery, Frame, SubmitStatus, WireModel
@@ -330,6 +335,8 @@ class _Bus:
         self.deadline_ns: int | None = None  # bus time the scheduler sleeps until (realtime)
         # Lockstep: per attached node, (next seq it has handled, its promise in bus time).
         self.idle: dict[str, tuple[int, int]] = {}
+        # Nodes the bench has stopped (SIGSTOP): owed no answer, their promise not kept to.
+        self.paused: set[str] = set()
         self.last_time_ns = -1  # lockstep: the last TIME event's bus time
         self.log_items: list[BusEvent | list[Delivery]] = []  # lockstep: not yet published
         self.log_deliveries = 0
@@ -388,13 +395,17 @@ class _Bus:
             fault_key(self.run, self.channel),
             zenoh.handlers.Callback(self._on_fault, indirect=False),
         )
+        self.pause_sub = session.declare_subscriber(
+            pause_key(self.run, self.channel),
+            zenoh.handlers.Callback(self._on_pause, indirect=False),
+        )
         self.stats_queryable = session.declare_queryable(
             stats_key(self.run, self.channel),
             zenoh.handlers.Callback(self._on_stats_query, indirect=False),
         )
         self.token = liveliness.declare_token(arbiter_token_key(self.run, self.channel))
-        self._entities = [self.token, self.stats_queryable, self.fault_sub, self.node_sub,
-                          self.tx_sub, self.pub, self.log_pub]
+        self._entities = [self.token, self.stats_queryable, self.pause_sub, self.fault_sub,
+                          self.node_sub, self.tx_sub, self.pub, self.log_pub]
 
     def _declare_pub(self, key_expr: str) -> Any:
         assert self._session is not None
@@ -485,6 +496,28 @@ class _Bus:
             self.model.add_fault(rule)
             self.fault_rules += 1
         self._kick()  # a rule may change when the wire's next event is
+
+    def _on_pause(self, sample: zenoh.Sample) -> None:
+        """The bench stopped or continued a node's process. Stopped, it answers nothing: the
+        wire goes on without its answers and past its last promise (a hung device on a real
+        bus), and the deliveries it misses wait in its socket. Continued, it is waited for
+        again: it must catch up with them, and promise anew, before the wire moves on."""
+        try:
+            node, paused = unpack_pause(sample.payload.to_bytes())
+        except WireFormatError as exc:
+            with self.lock:
+                self.malformed_payloads += 1
+            log.warning("%s: pause notice refused: %s", self.channel, exc)
+            return
+        with self.lock:
+            if paused:
+                self.paused.add(node)
+            else:
+                self.paused.discard(node)
+                if self._waiting_since is None and node in self._behind():
+                    # It owes answers for what it missed: the barrier deadline runs now.
+                    self._waiting_since = time.monotonic()
+        self._kick()
 
     # -- transmissions ----------------------------------------------------------------------
 
@@ -753,9 +786,9 @@ class _Bus:
     def _behind(self) -> list[str]:
         """Attached nodes that owe an answer: not yet caught up with what they were sent
         (or, just attached, not yet heard from). Under the lock."""
-        idle = self.idle
-        return [name for name, r in self.attached.items()
-                if (i := idle.get(name)) is None or i[0] <= r.last_seq]
+        idle, paused = self.idle, self.paused
+        return [name for name, r in self.attached.items() if name not in paused
+                and ((i := idle.get(name)) is None or i[0] <= r.last_seq)]
 
     def _owed(self, deliveries: list[Delivery]) -> bool:
         """Whether any attached node takes one of ``deliveries`` (and so must answer)."""
@@ -824,7 +857,8 @@ class _Bus:
                     self._waiting_since = None
                 if not behind:
                     horizon = clock.tick_ns + cfg.frame_ns if clock.ticks else 0
-                    safe = min([horizon, *(p for _, p in self.idle.values())])
+                    safe = min([horizon, *(p for n, (_, p) in self.idle.items()
+                                           if n not in self.paused)])
                     owed = run_wire(model, safe, cfg.quantum_ns, deliveries, self._owed)
                     if deliveries:
                         self.rounds += 1
@@ -894,6 +928,7 @@ class _Bus:
                 "load_seconds": s.seconds(),
                 "load_per_second": s.load_per_second()[-RECENT_LOAD_SECONDS:],
                 "missed_barriers": self.missed_barriers,
+                "paused_nodes": sorted(self.paused),
                 "lockstep_rounds": self.rounds,
                 "lockstep_round_wait_s": self.round_wait_s,
                 "lockstep_last_to_catch_up": dict(self.slowest),

@@ -122,16 +122,19 @@ __all__ = [
     "node_token_wildcard",
     "pack_bundle",
     "pack_fault_rule",
+    "pack_pause",
     "pack_rx_batch",
     "pack_stats",
     "pack_tx_at",
     "pack_tx_frame",
     "parse_node_token",
+    "pause_key",
     "rx_key",
     "stats_key",
     "tx_key",
     "tx_wildcard",
     "unpack_fault_rule",
+    "unpack_pause",
     "unpack_stats",
     "unpack_tx_at",
 ]
@@ -244,6 +247,30 @@ def stats_key(run: str, channel: str) -> str:
 def fault_key(run: str, channel: str) -> str:
     """Key the arbiter takes fault rules on (see :func:`pack_fault_rule`)."""
     return key(run, "can", channel, "fault")
+
+
+def pause_key(run: str, channel: str) -> str:
+    """Key on which the bench tells a lockstep arbiter that it has stopped (SIGSTOP) or
+    continued one of the bus's nodes (see :func:`pack_pause`)."""
+    return key(run, "can", channel, "pause")
+
+
+def pack_pause(node: str, paused: bool) -> bytes:
+    """``{"node": …, "paused": …}`` as JSON: a stopped node answers nothing, so the arbiter
+    neither waits for its answers nor holds the wire to its last promise until it goes on."""
+    return json.dumps({"node": node, "paused": paused}).encode()
+
+
+def unpack_pause(payload: bytes) -> tuple[str, bool]:
+    """Decode :func:`pack_pause`'s JSON; raises :class:`hil.WireFormatError` otherwise."""
+    try:
+        d = json.loads(payload)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise WireFormatError(f"pause notice is not JSON: {exc}") from None
+    if not (isinstance(d, dict) and isinstance(d.get("node"), str) and d["node"]
+            and isinstance(d.get("paused"), bool)):
+        raise WireFormatError('pause notice needs {"node": <name>, "paused": true|false}')
+    return d["node"], d["paused"]
 
 
 # -- helpers --------------------------------------------------------------------------------
