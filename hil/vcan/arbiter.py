@@ -791,8 +791,11 @@ class _Bus:
                 and ((i := idle.get(name)) is None or i[0] <= r.last_seq)]
 
     def _owed(self, deliveries: list[Delivery]) -> bool:
-        """Whether any attached node takes one of ``deliveries`` (and so must answer)."""
+        """Whether any attached node takes one of ``deliveries`` (and so must answer; a
+        stopped one does not)."""
         for name, r in self.attached.items():
+            if name in self.paused:
+                continue
             if not r.own:
                 return True
             for d in deliveries:
