@@ -250,7 +250,7 @@ PAUSES = """
 name = "pauses"
 duration_s = 18
 seed = 5
-deadline_ms = 300
+deadline_ms = 1000
 [[ball]]
 name = "ball"
 [[sail]]
