@@ -256,9 +256,10 @@ def pause_key(run: str, channel: str) -> str:
 
 
 def pack_pause(node: str, paused: bool) -> bytes:
-    """``{"node": …, "paused": …}`` as JSON: a stopped node answers nothing, so the arbiter
-    neither waits for its answers nor holds the wire to its last promise until it goes on."""
-    return json.dumps({"node": node, "paused": paused}).encode()
+    """``{"schema": 1, "node": …, "paused": …}`` as JSON: a stopped node answers nothing, so
+    the arbiter neither waits for its answers nor holds the wire to its last promise until
+    it goes on."""
+    return json.dumps({"schema": SCHEMA_VERSION, "node": node, "paused": paused}).encode()
 
 
 def unpack_pause(payload: bytes) -> tuple[str, bool]:
@@ -267,9 +268,11 @@ def unpack_pause(payload: bytes) -> tuple[str, bool]:
         d = json.loads(payload)
     except (ValueError, UnicodeDecodeError) as exc:
         raise WireFormatError(f"pause notice is not JSON: {exc}") from None
-    if not (isinstance(d, dict) and isinstance(d.get("node"), str) and d["node"]
+    if not (isinstance(d, dict) and d.get("schema") == SCHEMA_VERSION
+            and isinstance(d.get("node"), str) and d["node"]
             and isinstance(d.get("paused"), bool)):
-        raise WireFormatError('pause notice needs {"node": <name>, "paused": true|false}')
+        raise WireFormatError(f'pause notice needs {{"schema": {SCHEMA_VERSION}, '
+                              '"node": <name>, "paused": true|false}')
     return d["node"], d["paused"]
 
 
