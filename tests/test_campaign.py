@@ -8,6 +8,7 @@ from pathlib import Path
 import cantools
 import pytest
 
+from devices.icd import dbc_path
 from hil.cli import main as hil_main
 
 pytestmark = pytest.mark.system
@@ -31,7 +32,7 @@ def test_campaign_of_two_faults_writes_its_tables(tmp_path: Path,
     assert int(dead["ticks_lost"]) == 0
     # A dead sensor sends none of its messages for the 6 s: per the DBC's cycle times,
     # each that it sends in the run without faults.
-    db = cantools.database.load_file("devices/ants_sail.dbc")
+    db = cantools.database.load_file(dbc_path())
     sent = {line.split()[2].split("#")[0]
             for line in (out / "reference" / "can" / "sail0.log").read_text().splitlines()}
     sensor = {m.frame_id: 6000 // m.cycle_time for m in db.messages
