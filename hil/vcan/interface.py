@@ -721,13 +721,17 @@ class HilBus(can.BusABC):
                 return unpack_stats(reply.ok.payload.to_bytes())
         raise VcanOperationError(f"the arbiter of {self.channel} did not answer a stats query")
 
+    def _want_time_events(self) -> None:
+        """A node on its own route gets TIME events only once it asks: from now on."""
+        if self._route == ROUTE_OWN and not (self._subscribed and self._subscribed.want_time):
+            self._subscribe(self._sub_filters, want_time=True)
+
     def wait_bus_time(self, t_ns: int, timeout: float | None = None) -> bool:
         """Block until a lockstep ``TIME`` event says bus time reached ``t_ns``; True if so.
 
         When it returns True, every delivery up to ``t_ns`` is already queued for ``recv``.
         """
-        if self._route == ROUTE_OWN and not (self._subscribed and self._subscribed.want_time):
-            self._subscribe(self._sub_filters, want_time=True)  # TIME events from now on
+        self._want_time_events()
         with self._time_cond:
             return self._time_cond.wait_for(lambda: self._time_event_ns >= t_ns, timeout)
 
@@ -739,8 +743,7 @@ class HilBus(can.BusABC):
         there, and wait with no wake-up between them. Waiting with nothing queued, it is
         caught up, as in ``recv()``.
         """
-        if self._route == ROUTE_OWN and not (self._subscribed and self._subscribed.want_time):
-            self._subscribe(self._sub_filters, want_time=True)
+        self._want_time_events()
         with self._rx_lock:
             if not self._rx_queue:
                 self._app_waiting = True
