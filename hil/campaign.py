@@ -78,26 +78,22 @@ def with_fault(sc: Scenario, table: dict[str, Any] | None) -> Scenario:
     return out
 
 
-CAN_ERR_FLAG = 0x20000000  # an error frame's id in a candump log (SocketCAN's flag)
-
-
 def frames_by_id(log: Path) -> Counter[int]:
-    """Data and remote frames per CAN id in a candump log (error frames left out; no log,
-    none)."""
+    """Data and remote frames per CAN id in a candump log (error frames and lines that are
+    not candump lines left out; no log, none)."""
+    from hil.recording import RecordingError, parse_candump_line
+
     counts: Counter[int] = Counter()
     if not log.exists():
         return counts
     with log.open() as fh:
         for line in fh:
-            parts = line.split()
-            if len(parts) < 3 or "#" not in parts[2]:
-                continue
             try:
-                ident = int(parts[2].split("#", 1)[0], 16)
-            except ValueError:
+                parsed = parse_candump_line(line)
+            except RecordingError:
                 continue
-            if not ident & CAN_ERR_FLAG:
-                counts[ident] += 1
+            if parsed is not None and not parsed[2].is_error_frame:
+                counts[parsed[2].arbitration_id] += 1
     return counts
 
 
