@@ -144,6 +144,37 @@ def test_tick_size_does_not_change_the_wire() -> None:
     assert ref == scenario(MS) == scenario(37 * US) == scenario(10 * MS)
 
 
+def test_advance_started_gives_the_same_wire_as_each_frame_starts() -> None:
+    """What a realtime arbiter publishes at each start of frame is what ``advance`` gives
+    at each end: same deliveries, same order and seq, none later than its own start."""
+    def faulty() -> WireModel:
+        w = bus("a", "b", "c", seed=7)
+        w.add_fault(FaultRule("corrupt", probability=0.3))
+        w.add_fault(FaultRule("duplicate", probability=0.2, ids=frozenset({0x22})))
+        w.add_fault(FaultRule("stuck_dominant", start_ns=4 * MS, end_ns=5 * MS))
+        for i in range(60):
+            w.submit("abc"[i % 3], Frame(0x20 + i % 4, bytes([i])), i * 110 * US)
+        return w
+
+    def key(d: Delivery) -> tuple[object, ...]:
+        return (d.seq, d.t_start_ns, d.t_end_ns, d.sender, d.frame, d.to)
+
+    ref = run_events(faulty(), 20 * MS)
+    w = faulty()
+    got: list[tuple[int, Delivery]] = []
+    for _ in range(1_000_000):
+        t = w.next_start_ns()
+        if t is None or t > 20 * MS:
+            break
+        got += [(t + 1, d) for d in w.advance_started(t + 1)]
+    got += [(20 * MS, d) for d in w.advance_started(20 * MS)]
+    assert [key(d) for _, d in got] == [key(d) for d in ref]
+    assert any(d.frame.is_error_frame for d in ref) and len(frames_only(ref)) > 60
+    frames = [(t, d) for t, d in got if not d.frame.is_error_frame]
+    assert all(t <= d.t_start_ns + 1 for t, d in frames), "out when it starts, not later"
+    assert sum(t < d.t_end_ns for t, d in frames) == len(frames)
+
+
 def test_next_event_ns() -> None:
     w = bus("a", "b")
     assert w.next_event_ns() is None

@@ -17,6 +17,9 @@ How the wire behaves:
 * A transmission is started at SOF: :meth:`WireModel.advance` to ``t`` commits every
   transmission starting before ``t`` and returns the deliveries ending at or before ``t``;
   the rest come out of later calls. Nothing is dropped for want of a tick.
+  :meth:`WireModel.advance_started` returns the same deliveries as soon as their
+  transmission has started (a realtime arbiter publishes them then; receivers hold each
+  until its end).
 * A frame is acknowledged when another attached node that is not bus-off and whose
   transceiver is on is present; else it is an ACK error and the controller retransmits it,
   as real ones do (a lone node climbs to error-passive, then stays there). Every failed
@@ -419,6 +422,29 @@ class WireModel:
             self._seq += 1
         return out
 
+    def advance_started(self, t_ns: int) -> list[Delivery]:
+        """Run the wire to ``t_ns`` like :meth:`advance`, but return every delivery already
+        decided: those of the transmissions that began before ``t_ns`` (decided at their
+        SOF, see the module docstring), also those that end later.
+
+        The same deliveries as :meth:`advance` gives, in the same order with the same
+        ``seq``, only sooner: a realtime arbiter publishes a frame as it starts and each
+        receiver holds it until its ``t_end_ns``. Mix the two calls only in that order of
+        time (what one returned, the other never returns again).
+        """
+        if t_ns < self._now:
+            raise ValueError(f"time went backwards: advance_started({t_ns}) after {self._now}")
+        self._run(t_ns)
+        self._now = t_ns
+        self._log_windows(t_ns)
+        out: list[Delivery] = []
+        heap = self._heap
+        while heap:
+            t_end, _, t_start, sender, frame, to = heapq.heappop(heap)
+            out.append(Delivery(self._seq, t_start, t_end, sender, frame, to))
+            self._seq += 1
+        return out
+
     def next_event_ns(self) -> int | None:
         """When to call :meth:`advance` next, if nothing new is submitted.
 
@@ -429,6 +455,20 @@ class WireModel:
         """
         if self._heap:
             return self._heap[0][0]
+        return self._next_wire_event(at_start=False)
+
+    def next_start_ns(self) -> int | None:
+        """When to call :meth:`advance_started` next, if nothing new is submitted: at once
+        (the last call's time) if a delivery is decided; else the start of the wire's next
+        transmission, a bus-off recovery, or a stuck-bus step. Advance to just past it:
+        a transmission that starts at ``t`` is decided by ``advance_started(t + 1)``.
+        None when the wire has nothing left to do.
+        """
+        if self._heap:
+            return self._now
+        return self._next_wire_event(at_start=True)
+
+    def _next_wire_event(self, *, at_start: bool) -> int | None:
         best: int | None = None
 
         def consider(t: int | None) -> None:
@@ -444,9 +484,12 @@ class WireModel:
                 consider(max(stuck.start, self._bus_free))
             s, contenders = self._next_transmission()
             if s is not None:
-                _, pend, _ = min(contenders, key=lambda c: (c[1].key, c[1].order))
-                dup = any(r.kind == "duplicate" for r in self._frame_rules)
-                consider(s + pend.dur_ns - (self._bits_ns(4) if dup else 0))
+                if at_start:
+                    consider(s)
+                else:
+                    _, pend, _ = min(contenders, key=lambda c: (c[1].key, c[1].order))
+                    dup = any(r.kind == "duplicate" for r in self._frame_rules)
+                    consider(s + pend.dur_ns - (self._bits_ns(4) if dup else 0))
             for n in self._nodes.values():
                 if n.attached and n.fc.state is NodeState.BUS_OFF:
                     consider(self._recovery_time(n))
