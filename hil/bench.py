@@ -52,6 +52,7 @@ import numpy as np
 __all__ = ["main"]
 
 _DATA = struct.Struct("<BI3x")  # sender index, seq, padding: 8 bytes
+BENCH_ID = 0x100  # node i sends on BENCH_ID + i
 _GUARD_S = 60.0  # failure guard while waiting for children
 
 
@@ -64,7 +65,7 @@ def _node_main(args: argparse.Namespace) -> int:
     t_send = np.zeros(args.count, dtype=np.int64)
     rx_key = np.zeros(total, dtype=np.int64)  # sender << 32 | seq, in receive order
     rx_t = np.zeros(total, dtype=np.int64)
-    rx_bus = np.zeros(total, dtype=np.int64)  # hil: t_end of the delivery, bus ns
+    rx_sof = np.zeros(total, dtype=np.int64)  # hil: the frame's start of frame, monotonic ns
     n_rx = 0
     origin = 0
     if args.transport == "hil":
@@ -74,7 +75,7 @@ def _node_main(args: argparse.Namespace) -> int:
 
         bus = HilBus(args.channel, endpoint=args.endpoint, run=args.run, node=f"b{args.index}",
                      receive_own_messages=True)
-        ident = 0x100 + args.index
+        ident = BENCH_ID + args.index
 
         def send(data: bytes) -> None:
             bus.send(can.Message(arbitration_id=ident, data=data, is_extended_id=False))
@@ -157,13 +158,13 @@ def _node_main(args: argparse.Namespace) -> int:
         index, seq = unpack(data)
         rx_key[n_rx] = (index << 32) | seq
         rx_t[n_rx] = t
-        rx_bus[n_rx] = last_bus_ns[0] + origin if origin else 0
+        rx_sof[n_rx] = last_bus_ns[0] + origin if origin else 0
         n_rx += 1
     th.join()
     r1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_s = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
     np.savez(args.out, t_send=t_send, rx_key=rx_key[:n_rx], rx_t=rx_t[:n_rx],
-             rx_wire_end=rx_bus[:n_rx], cpu_s=np.array(cpu_s))
+             rx_sof=rx_sof[:n_rx], cpu_s=np.array(cpu_s))
     close()
     return 0
 
@@ -323,11 +324,13 @@ class RunResult:
     latency_p50_us: float = 0.0
     latency_p99_us: float = 0.0
     latency_max_us: float = 0.0
-    # hil only: send() → end of the frame on the wire, and wire end → recv() returns
+    # hil only: send() → the frame's end on the wire (its start of frame, from the
+    # Message's timestamp, plus its exact length), and that end → recv() returns
     to_wire_end_p50_us: float = 0.0
     to_wire_end_p99_us: float = 0.0
     after_wire_end_p50_us: float = 0.0
     after_wire_end_p99_us: float = 0.0
+    before_wire_end: int = 0  # frames a receiver got before their end of frame (must be 0)
     cpu_us_per_frame: dict[str, float] = field(default_factory=dict)
     machine_busy: float = 0.0  # share of all CPUs busy during the run (everything)
     others_busy: float = 0.0  # share of all CPUs used by processes not in this run
@@ -386,6 +389,17 @@ def _run(transport: str, nodes: int, load: float, capacity_fps: float, duration_
     return res
 
 
+def _frame_lengths_ns(sender: int, count: int, bitrate: int = 1_000_000) -> Any:
+    """How long each of a bench node's frames holds the wire, ns (exact bit counts, stuff
+    bits and intermission included, as the wire model counts them)."""
+    from hil.vcan.bits import frame_bits, frame_duration_ns
+
+    return np.array([frame_duration_ns(frame_bits(BENCH_ID + sender, is_extended=False,
+                                                  is_remote=False, dlc=8,
+                                                  data=_DATA.pack(sender, seq)), bitrate)
+                     for seq in range(count)], dtype=np.int64)
+
+
 def _analyse(transport: str, load: float, offered: float, nodes: int, count: int,
              data: list[Any], server_cpu_s: float) -> RunResult:
     expected = nodes * count
@@ -406,6 +420,7 @@ def _analyse(transport: str, load: float, offered: float, nodes: int, count: int
             preds.setdefault(cur, set()).add(prev)
     res.frames_in_different_order = sum(1 for p in preds.values() if len(p) > 1)
     lat = []
+    length_ns = [_frame_lengths_ns(s, count) for s in range(nodes)]
     to_end: list[Any] = []
     after_end: list[Any] = []
     t_first = min(int(d["t_send"][0]) for d in data)
@@ -419,10 +434,12 @@ def _analyse(transport: str, load: float, offered: float, nodes: int, count: int
             sel = senders == s
             t_send = data[s]["t_send"][seq[sel]]
             lat.append(d["rx_t"][sel] - t_send)
-            wire_end = d["rx_wire_end"][sel]
-            if wire_end.size and wire_end.all():
+            sof = d["rx_sof"][sel]
+            if sof.size and sof.all():
+                wire_end = sof + length_ns[s][seq[sel]]
                 to_end.append(wire_end - t_send)
                 after_end.append(d["rx_t"][sel] - wire_end)
+                res.before_wire_end += int(np.count_nonzero(d["rx_t"][sel] < wire_end))
     if to_end:
         a, b = np.concatenate(to_end) / 1e3, np.concatenate(after_end) / 1e3
         res.to_wire_end_p50_us, res.to_wire_end_p99_us = map(float, np.percentile(a, [50, 99]))
@@ -446,14 +463,8 @@ def _analyse(transport: str, load: float, offered: float, nodes: int, count: int
 
 def _capacity_fps(bitrate: int = 1_000_000) -> float:
     """Frames/s one bus carries back to back with the bench's 8-byte frames."""
-    from hil.vcan.bits import frame_bits, frame_duration_ns
-
-    durations = [
-        frame_duration_ns(frame_bits(0x100 + i % 3, is_extended=False, is_remote=False, dlc=8,
-                                     data=_DATA.pack(i % 3, seq)), bitrate)
-        for i, seq in enumerate(range(0, 3000, 7))
-    ]
-    return 1e9 / (sum(durations) / len(durations))
+    lengths = np.concatenate([_frame_lengths_ns(i, 3000, bitrate)[::7] for i in range(3)])
+    return float(1e9 / lengths.mean())
 
 
 def _can_bench(args: argparse.Namespace) -> int:
@@ -490,9 +501,11 @@ def _can_bench(args: argparse.Namespace) -> int:
               f"{r.cpu_us_per_frame['per_node']:9.1f} {r.others_busy:6.0%}")
     for r in results:
         if r.transport == "hil":
-            print(f"hil {r.load:.2f}: send→wire end p50 {r.to_wire_end_p50_us:.0f} µs, "
-                  f"p99 {r.to_wire_end_p99_us:.0f} µs; wire end→recv p50 "
-                  f"{r.after_wire_end_p50_us:.0f} µs, p99 {r.after_wire_end_p99_us:.0f} µs")
+            print(f"hil {r.load:.2f}: send→end of frame on the wire p50 "
+                  f"{r.to_wire_end_p50_us:.0f} µs, p99 {r.to_wire_end_p99_us:.0f} µs; end of "
+                  f"frame→recv p50 {r.after_wire_end_p50_us:.0f} µs, p99 "
+                  f"{r.after_wire_end_p99_us:.0f} µs; received before their end: "
+                  f"{r.before_wire_end}")
     return 0
 
 
