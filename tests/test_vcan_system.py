@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -20,6 +21,7 @@ import can
 import pytest
 
 from envsim.wire import ClockTick, clock_key
+from hil.vcan.bits import frame_bits, frame_duration_ns
 from hil.vcan.wire import TxBatch, pack_pause, pause_key
 from hil.vcan.wire_model import Frame
 
@@ -168,6 +170,53 @@ def test_nodes_notice_when_the_arbiter_goes(
     assert bus.state is can.BusState.ERROR
     with pytest.raises(can.CanOperationError, match="is gone"):
         bus.send(can.Message(arbitration_id=0x1, data=b"", is_extended_id=False))
+
+
+def test_realtime_frames_start_when_sent_and_reach_every_node_at_their_end(
+    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any]
+) -> None:
+    arb = arbiter_factory(["sail0"])
+    tx, rx = bus_on(arb, node="tx", receive_own_messages=True), bus_on(arb, node="rx")
+    origin = int(arb.stats("sail0")["clock_origin_monotonic_ns"])  # bus time 0, monotonic
+
+    def start_end(m: can.Message) -> tuple[int, int]:
+        """Start and end of frame on CLOCK_MONOTONIC: the SOF stamp plus the frame's exact
+        length (bits counted from its bit stream, at the arbiter's 1 Mbit/s)."""
+        sof = origin + round(m.timestamp * 1e9)
+        fb = frame_bits(m.arbitration_id, is_extended=False, is_remote=False, dlc=m.dlc,
+                        data=bytes(m.data))
+        return sof, sof + frame_duration_ns(fb, 1_000_000)
+
+    # One at a time, each sent once the last has reached both nodes: the bus is idle.
+    started_in_call = 0
+    for i in range(50):
+        before = time.monotonic_ns()
+        tx.send(can.Message(arbitration_id=0x123, data=bytes([i] * 8), is_extended_id=False))
+        after = time.monotonic_ns()
+        for b in (rx, tx):  # the other node, and the sender's own echo
+            m = b.recv(timeout=GUARD_S)
+            got = time.monotonic_ns()
+            assert m is not None and bytes(m.data) == bytes([i] * 8)
+            sof, eof = start_end(m)
+            assert sof >= before, "a frame never starts before it is sent"
+            assert got >= eof, "no node gets a frame before its end of frame"
+        started_in_call += sof <= after
+    # It starts at the send() call, not when it reaches the arbiter (a hop later); an
+    # arbiter wake-up between the two (its stats, once a second) may move a few.
+    assert started_in_call >= 45
+    # Queued behind each other, frames tile the wire, and each arrives after its end.
+    send_numbered(tx, 30)
+    ends = []
+    for _ in range(30):
+        m = rx.recv(timeout=GUARD_S)
+        got = time.monotonic_ns()
+        assert m is not None
+        sof, eof = start_end(m)
+        assert got >= eof
+        ends.append((sof, eof))
+    gaps = [b[0] - a[1] for a, b in itertools.pairwise(ends)]
+    assert min(gaps) >= 0, "one frame at a time on the wire"
+    assert gaps.count(0) >= 20, "back to back: each starts at the end of the one before"
 
 
 def send_numbered(bus: Any, n: int) -> None:

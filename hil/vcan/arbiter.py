@@ -12,9 +12,16 @@ in the same order as every other node; recorders read the ``log`` key.
 Bus time, integer ns, comes from one of two clocks:
 
 ``realtime``
-    ``time.monotonic_ns()`` since the arbiter started. A delivery goes out when the wall
-    clock reaches its ``t_end_ns``; the scheduler sleeps on an Event with a timeout to the
-    wire's next event (no busy loop), and a new submission wakes it.
+    ``time.monotonic_ns()`` since the arbiter started (``ATTACHED`` tells each node the
+    origin on CLOCK_MONOTONIC). A node stamps each frame with the bus time of its
+    ``send()`` (``TxAt``; the arbiter keeps it within ``STAMP_WINDOW_NS`` before the
+    frame's arrival and never later), so a frame sent to an idle bus starts when it was
+    sent, not when it arrived. A transmission is decided at its start of frame, and its
+    delivery goes out then; each receiver holds it until the wall clock reaches its
+    ``t_end_ns``. So a frame reaches the apps at its end of frame, or as soon after as
+    the two zenoh hops allow, and the hop to the receivers runs while the frame is still
+    on the wire. The scheduler sleeps on an Event with a timeout to the wire's next start
+    (no busy loop), and a new submission wakes it.
 ``lockstep``
     Simulated time. After the :class:`envsim.wire.ClockTick` at t on ``ants/<run>/clock``
     the wire may run to t + ``frame_ns``, no further. Nodes stamp each frame with the bus
@@ -139,6 +146,9 @@ _BUNDLE_KIND = bytes((KIND_BUNDLE,))
 LOG_FLUSH_DELIVERIES = 4096  # lockstep: publish the log early if a frame brings this many
 LOG_PERIOD_NS = 20_000_000  # realtime: the log goes out at most this often (recorders only)
 _PR_SET_TIMERSLACK = 29  # linux/prctl.h
+# Realtime: a frame's send stamp is kept within this much before its arrival (a node whose
+# clock disagrees cannot move a frame further into the past), and never after it.
+STAMP_WINDOW_NS = 5_000_000
 
 
 @dataclass(frozen=True)
@@ -471,9 +481,11 @@ class _Bus:
                         self._next_id += 1
                     self.counters.setdefault(name, _NodeCounters())
                     cfg = self.arbiter.config
+                    realtime = self.clock.mode is Mode.REALTIME
                     self.events.append((own_key if own else None, BusEvent(
                         EventKind.ATTACHED, node_id, name, now, cfg.bitrate_bps,
-                        cfg.data_bitrate_bps or 0, self.clock.mode, session_id)))
+                        cfg.data_bitrate_bps or 0, self.clock.mode, session_id,
+                        self.clock.origin_monotonic_ns if realtime else 0)))
             elif owner == session_id:
                 self.model.detach(name)
                 del self.attached[name]
@@ -617,6 +629,8 @@ class _Bus:
                 if isinstance(item, tuple) and len(item) == 2 and isinstance(item[1], Frame):
                     at, frame = item
                     frames: tuple[Frame, ...] = (frame,)
+                    if realtime:  # the send's stamp, within the window before arrival
+                        at = min(max(at, t - STAMP_WINDOW_NS), t)
                     t_sub = max(at, model.now_ns)
                 else:
                     frames, t_sub = item, t
@@ -631,7 +645,7 @@ class _Bus:
             # new frame only joins the queue, and the wake would be wasted.
             due = bool(self.events) or not realtime
             if realtime and not due:
-                nxt = model.next_event_ns()
+                nxt = model.next_start_ns()
                 deadline = self.deadline_ns
                 due = nxt is not None and (deadline is None or nxt < deadline)
         return due
@@ -735,7 +749,8 @@ class _Bus:
                     self._node_pubs.pop(k).undeclare()
 
     def _schedule_loop(self) -> None:
-        """Realtime: deliver when the wall clock reaches each frame's end (no busy loop)."""
+        """Realtime: publish each transmission when the wall clock reaches its start (no
+        busy loop); receivers hold it until its end."""
         if self.clock.mode is Mode.LOCKSTEP:
             self._lockstep_loop()
             return
@@ -750,9 +765,11 @@ class _Bus:
             mono = time.monotonic_ns()
             with self.lock:
                 now = max(clock.wall_ns(), model.now_ns)
-                deliveries = model.advance(now)
+                # What has started by now is decided: out at once, held by the receivers
+                # until its end of frame (+ 1: a transmission starting at now is decided).
+                deliveries = model.advance_started(now + 1)
                 events, self.events = self.events, []
-                nxt = model.next_event_ns()
+                nxt = model.next_start_ns()
                 self.deadline_ns = nxt
                 plan = self._plan(events, deliveries) if deliveries or events else []
                 # Recorders are not waited on: one log message per period, not per delivery.

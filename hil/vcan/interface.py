@@ -36,6 +36,11 @@ Semantics, as close to SocketCAN as the model allows:
   answer to a delivery (and a ticked node's frames before its ``lockstep_ready``) travel
   with the ``Idle`` that follows them, in one message; their bus times are those of the
   ``send()`` calls.
+* Realtime: a frame enters arbitration at the bus time of its ``send()`` call (stamped by
+  the node on CLOCK_MONOTONIC, which the arbiter's origin relates to bus time), and every
+  node, the sender's echo included, gets it when the wall clock reaches its end of frame,
+  or as soon after as zenoh brings it: the arbiter sends each frame at its start and the
+  bus holds it until its end.
 * ``receive_own_messages=True``: the sender's echo arrives in wire order (``is_rx`` False),
   as with SocketCAN's ``CAN_RAW_RECV_OWN_MSGS``.
 * Filters (``can_filters`` / ``set_filters``, python-can's matching rules) are applied by
@@ -290,6 +295,8 @@ class HilBus(can.BusABC):
         # or by a ticked node before its lockstep_ready) travel with it, in one message.
         self._ticked = bool(lockstep_ticked)
         self._in_reaction = False  # recv() handed the app a delivery; no Idle since
+        # Realtime: CLOCK_MONOTONIC at bus time 0 (from ATTACHED): stamps and holds frames.
+        self._origin_ns = 0
         self._held: list[bytes] = []
         self._rfd, self._wfd = os.pipe()
         os.set_blocking(self._rfd, False)
@@ -473,6 +480,9 @@ class HilBus(can.BusABC):
             msgs.append((msg, t_end))
         if t_end:
             self.bus_time_ns = t_end
+        if self._origin_ns and msgs:
+            self._enqueue_at_ends(msgs)
+            return
         with self._rx_lock:
             if seq >= 0:
                 self._seen_seq = seq + 1
@@ -482,6 +492,24 @@ class HilBus(can.BusABC):
                 # Nothing in this batch for the app, and nothing left from before: there is
                 # nothing it could answer, so it is caught up whatever it is doing.
                 self._report_idle_locked(nothing_new=True)
+
+    def _enqueue_at_ends(self, msgs: list[tuple[can.Message, int]]) -> None:
+        """Realtime: queue each frame when the wall clock reaches its end of frame (the
+        arbiter sends it at its start). Waits here, on zenoh's thread for this bus: the
+        frames after it on the bus end later anyway, and nothing else waits on it."""
+        origin = self._origin_ns
+        i = 0
+        while i < len(msgs):
+            due_ns = msgs[i][1] + origin - time.monotonic_ns()
+            if due_ns > 0:
+                time.sleep(due_ns / 1e9)
+            now_bus = time.monotonic_ns() - origin
+            j = i + 1
+            while j < len(msgs) and msgs[j][1] <= now_bus:
+                j += 1
+            with self._rx_lock:
+                self._enqueue_locked(msgs[i:j])
+            i = j
 
     def _report_idle_locked(self, nothing_new: bool = False) -> None:
         """Lockstep: tell the arbiter we are caught up — the app waits in recv() with
@@ -550,6 +578,7 @@ class HilBus(can.BusABC):
                 self.bitrate_bps = ev.bitrate_bps
                 self.data_bitrate_bps = ev.data_bitrate_bps or None
                 self.mode = ev.mode
+                self._origin_ns = ev.origin_ns if ev.mode is Mode.REALTIME else 0
                 self.bus_time_ns = ev.bus_time_ns
                 self._my_id = ev.node_id
                 self._attached.set()
@@ -657,6 +686,11 @@ class HilBus(can.BusABC):
                     # other frame goes now.
                     if not (self._in_reaction or self._ticked):
                         self._flush_locked()
+            elif self._origin_ns:
+                # Stamped with the bus time of this call: on an idle bus the frame starts
+                # now, however long it takes to reach the arbiter.
+                self._pub.put(pack_tx_at(time.monotonic_ns() - self._origin_ns,
+                                         msg.arbitration_id, flags, msg.dlc, data))
             else:
                 self._pub.put(pack_tx_frame(msg.arbitration_id, flags, msg.dlc, data))
         except zenoh.ZError as exc:

@@ -31,15 +31,17 @@ is the wire itself (error frames), ``to_id`` 0 means every node, the sender's ec
 included.
 
 ``BusEvent`` (kind 3): ``u8 event, u16 node_id, i64 bus_time_ns, u32 bitrate_bps,
-u32 data_bitrate_bps, u8 mode, u8 name_length, name, u8 detail_length, detail``.
+u32 data_bitrate_bps, u8 mode, i64 origin_ns, u8 name_length, name, u8 detail_length,
+detail``. ``origin_ns`` (``ATTACHED``, realtime): CLOCK_MONOTONIC at bus time 0; else 0.
 
 ``Barrier`` (kind 4, node → arbiter on the node's ``tx`` key): ``u32 token``. The arbiter
 handles a node's tx messages in order, so when it answers with a ``BARRIER`` event carrying
 the token, everything the node sent before has been taken (and counted).
 
-Lockstep only, node → arbiter on the ``tx`` key: ``TxAt`` (kind 5) is one frame with the
-bus time at which it enters arbitration (:func:`pack_tx_at`); ``Idle`` (kind 6) says the
-node has handled every delivery before a seq and what it promises (:class:`Idle`).
+Node → arbiter on the ``tx`` key: ``TxAt`` (kind 5) is one frame with the bus time at
+which it enters arbitration (:func:`pack_tx_at`; realtime: the bus time of the ``send()``
+call); lockstep only, ``Idle`` (kind 6) says the node has handled every delivery before a
+seq and what it promises (:class:`Idle`).
 
 ``Bundle`` (kind 8, node → arbiter): ``u16 count``, then per message ``u16 length``
 and the message (a ``TxAt``, ``Idle``, ``Subscribe``…), taken in order as if sent one by
@@ -139,7 +141,8 @@ __all__ = [
     "unpack_tx_at",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # of the binary messages (2: BusEvent carries origin_ns)
+PAUSE_SCHEMA = 1  # of the JSON pause notice
 
 KIND_TX = 1
 KIND_RX = 2
@@ -170,7 +173,8 @@ MAX_RX_BATCH = 1024  # deliveries per RxBatch message: bounds message size (~100
 _HEAD = struct.Struct("<BBH")  # kind, version, count
 _TX_REC = struct.Struct("<IBBB")  # arbitration_id, flags, dlc, data_length
 _RX_REC = struct.Struct("<QqqHHIBBB")  # seq, t_start, t_end, sender, to, id, flags, dlc, len
-_EVENT = struct.Struct("<BBBHqIIB")  # kind, version, event, node_id, bus_time, br, dbr, mode
+# kind, version, event, node_id, bus_time, br, dbr, mode, origin
+_EVENT = struct.Struct("<BBBHqIIBq")
 _BARRIER = struct.Struct("<BBI")  # kind, version, token
 _TX_AT = struct.Struct("<BBqIBBB")  # kind, version, at_ns, arbitration_id, flags, dlc, len
 _IDLE = struct.Struct("<BBQq")  # kind, version, next_seq, promise_ns
@@ -259,7 +263,7 @@ def pack_pause(node: str, paused: bool) -> bytes:
     """``{"schema": 1, "node": …, "paused": …}`` as JSON: a stopped node answers nothing, so
     the arbiter neither waits for its answers nor holds the wire to its last promise until
     it goes on."""
-    return json.dumps({"schema": SCHEMA_VERSION, "node": node, "paused": paused}).encode()
+    return json.dumps({"schema": PAUSE_SCHEMA, "node": node, "paused": paused}).encode()
 
 
 def unpack_pause(payload: bytes) -> tuple[str, bool]:
@@ -268,10 +272,10 @@ def unpack_pause(payload: bytes) -> tuple[str, bool]:
         d = json.loads(payload)
     except (ValueError, UnicodeDecodeError) as exc:
         raise WireFormatError(f"pause notice is not JSON: {exc}") from None
-    if not (isinstance(d, dict) and d.get("schema") == SCHEMA_VERSION
+    if not (isinstance(d, dict) and d.get("schema") == PAUSE_SCHEMA
             and isinstance(d.get("node"), str) and d["node"]
             and isinstance(d.get("paused"), bool)):
-        raise WireFormatError(f'pause notice needs {{"schema": {SCHEMA_VERSION}, '
+        raise WireFormatError(f'pause notice needs {{"schema": {PAUSE_SCHEMA}, '
                               '"node": <name>, "paused": true|false}')
     return d["node"], d["paused"]
 
@@ -391,7 +395,8 @@ class TxBatch:
 
 
 def pack_tx_at(at_ns: int, arbitration_id: int, flags: int, dlc: int, data: bytes) -> bytes:
-    """One frame that enters arbitration at bus time ``at_ns`` (lockstep), as SO_TXTIME.
+    """One frame that enters arbitration at bus time ``at_ns`` (lockstep: as SO_TXTIME;
+    realtime: the bus time of the send).
 
     Layout: ``u8 kind (5), u8 version, i64 at_ns, u32 id, u8 flags, u8 dlc, u8 len, data``.
     """
@@ -720,6 +725,8 @@ class BusEvent:
     :ivar data_bitrate_bps: CAN FD data-phase bit rate (bit/s), 0 when not set (FD data
         then goes at the nominal rate).
     :ivar detail: the zenoh session id of the node's process (``ATTACHED``/``REFUSED``).
+    :ivar origin_ns: ``ATTACHED`` on a realtime bus: ``time.monotonic_ns()`` at bus time 0
+        (the arbiter's clock, system-wide on this machine); else 0.
     """
 
     KIND: ClassVar[int] = KIND_EVENT
@@ -731,6 +738,7 @@ class BusEvent:
     data_bitrate_bps: int = 0
     mode: Mode = Mode.REALTIME
     detail: str = ""
+    origin_ns: int = 0
 
     def pack(self) -> bytes:
         """Encode (layout in the module docstring)."""
@@ -741,7 +749,7 @@ class BusEvent:
         return (
             _EVENT.pack(KIND_EVENT, SCHEMA_VERSION, int(self.event), self.node_id,
                         self.bus_time_ns, self.bitrate_bps, self.data_bitrate_bps,
-                        int(self.mode))
+                        int(self.mode), self.origin_ns)
             + bytes((len(name),)) + name + bytes((len(detail),)) + detail
         )
 
@@ -749,7 +757,8 @@ class BusEvent:
     def unpack(cls, payload: bytes) -> BusEvent:
         """Decode; raises :class:`hil.WireFormatError` on a malformed payload."""
         try:
-            kind, version, event, node_id, t, br, dbr, mode = _EVENT.unpack_from(payload, 0)
+            kind, version, event, node_id, t, br, dbr, mode, origin = _EVENT.unpack_from(
+                payload, 0)
             offset = _EVENT.size
             n = payload[offset]
             name = payload[offset + 1 : offset + 1 + n]
@@ -768,7 +777,7 @@ class BusEvent:
             raise WireFormatError("BusEvent length does not match its fields")
         try:
             return cls(EventKind(event), node_id, name.decode(), t, br, dbr, Mode(mode),
-                       detail.decode())
+                       detail.decode(), origin)
         except (ValueError, UnicodeDecodeError) as exc:
             raise WireFormatError(f"BusEvent field out of range: {exc}") from None
 
