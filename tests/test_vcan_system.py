@@ -219,6 +219,19 @@ def test_realtime_frames_start_when_sent_and_reach_every_node_at_their_end(
     assert gaps.count(0) >= 20, "back to back: each starts at the end of the one before"
 
 
+def test_a_node_whose_clock_is_not_the_arbiters_is_not_held_for_ever(
+    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any],
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    arb = arbiter_factory(["sail0"])
+    tx, rx = bus_on(arb, node="tx"), bus_on(arb, node="rx")
+    rx._origin_ns += 3_600 * 10**9  # as if on another host: its frames end an hour ahead
+    tx.send(can.Message(arbitration_id=0x7, data=b"\x01", is_extended_id=False))
+    m = rx.recv(timeout=GUARD_S)
+    assert m is not None and bytes(m.data) == b"\x01", "delivered, not held for an hour"
+    assert "clock origin does not apply here" in caplog.text
+
+
 def send_numbered(bus: Any, n: int) -> None:
     """Queue n 8-byte frames on id 0x100, frame i filled with byte i."""
     for i in range(n):

@@ -147,6 +147,11 @@ _open_buses: weakref.WeakSet[HilBus] = weakref.WeakSet()
 _SWITCH_INTERVAL_S = float(os.environ.get("HIL_SWITCH_US", "100")) / 1e6
 
 
+# Realtime: a frame is held at most this long for its end of frame (a CAN FD frame of
+# 64 bytes at 10 kbit/s lasts about 60 ms).
+HOLD_LIMIT_NS = 200_000_000
+
+
 @atexit.register
 def _shutdown_open_buses() -> None:
     # A bus left open at exit still has zenoh threads that call into Python; if the
@@ -501,6 +506,14 @@ class HilBus(can.BusABC):
         i = 0
         while i < len(msgs):
             due_ns = msgs[i][1] + origin - time.monotonic_ns()
+            if due_ns > HOLD_LIMIT_NS:
+                # Longer than any frame lasts: the arbiter's clock is not ours (another
+                # host). Deliver on arrival from now on, as a bus without the origin does.
+                log.warning("%s: a frame ends %.3f s from now on our clock; the arbiter's "
+                            "clock origin does not apply here, frames are no longer held",
+                            self.channel, due_ns / 1e9)
+                self._origin_ns = origin = 0
+                due_ns = 0
             if due_ns > 0:
                 time.sleep(due_ns / 1e9)
             now_bus = time.monotonic_ns() - origin
