@@ -53,6 +53,7 @@ __all__ = ["main"]
 
 _DATA = struct.Struct("<BI3x")  # sender index, seq, padding: 8 bytes
 BENCH_ID = 0x100  # node i sends on BENCH_ID + i
+CAN_P99_TARGET_US = 1000.0  # one-way latency at 50 % load, real time (virtual CAN issue)
 _GUARD_S = 60.0  # failure guard while waiting for children
 
 
@@ -506,6 +507,18 @@ def _can_bench(args: argparse.Namespace) -> int:
                   f"frame→recv p50 {r.after_wire_end_p50_us:.0f} µs, p99 "
                   f"{r.after_wire_end_p99_us:.0f} µs; received before their end: "
                   f"{r.before_wire_end}")
+    for r in results:
+        if r.transport != "hil":
+            continue
+        if r.load >= 1.0:
+            clean = (r.lost == r.duplicated == r.reordered == 0 and r.same_order_everywhere
+                     and r.sustained_fps >= 0.99 * r.offered_fps)
+            print(f"target, 100 % load with no loss and one order at every receiver: "
+                  f"{'met' if clean else 'NOT met'} ({r.sustained_fps:.0f} frames/s)")
+        elif abs(r.load - 0.5) < 1e-9:
+            met = r.latency_p99_us <= CAN_P99_TARGET_US
+            print(f"target, p99 ≤ {CAN_P99_TARGET_US:.0f} µs at 50 % load: "
+                  f"{'met' if met else 'NOT met'} ({r.latency_p99_us:.0f} µs)")
     return 0
 
 
