@@ -16,7 +16,7 @@ Measures the virtual CAN bus with real processes on this machine:
   a bare router, no arbiter): its loss and the share of frames whose predecessor differs
   between receivers — what the arbiter exists to prevent.
 
-``python -m hil.bench loop [--sails 1,4,10] [--duration 60] [--devices basic|all] [--json]``
+``python -m hil.bench loop [--sails 1,4,10] [--duration 600] [--devices basic|all] [--json]``
 
 The whole bench in lockstep, every process real, for each sail count: simulated seconds
 per wall second, CPU per frame by process kind, the wall time the arbiters waited for
@@ -756,7 +756,9 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_can_bench)
     lp = sub.add_parser("loop", help="the whole bench in lockstep: sim s per wall s")
     lp.add_argument("--sails", default="1,4,10", help="sail counts (1,4,10)")
-    lp.add_argument("--duration", type=float, default=60.0, help="sim seconds per run (60)")
+    lp.add_argument("--duration", type=float, default=600.0,
+                    help="sim seconds per run (600: long enough that start-up transients "
+                         "and one-off costs, such as the first memory sample, weigh little)")
     lp.add_argument("--devices", choices=sorted(LOOP_DEVICES), default="basic",
                     help="what each sail carries: basic (sun sensor, actuator, clock) or "
                          "all (also the LED array, stereo rig and shutter bank)")
