@@ -29,6 +29,7 @@ leaves no process behind, and its files (flushed line by line) up to that moment
 
 from __future__ import annotations
 
+import bisect
 import collections
 import contextlib
 import csv
@@ -54,6 +55,7 @@ from hil.topology import Proc, processes
 STOP_GRACE_S = 5.0
 WORLD_DONE_GRACE_S = 2.0  # a world that exited 0: how long its last status may lag its exit
 START_TIMEOUT_S = 120.0
+TICKS_KEPT = 4096  # real time: world ticks kept to date the buses' frames
 MEMORY_PERIOD_S = 5.0  # wall seconds between memory samples (memory.csv)
 # How a child ends when it was told to stop (clean exit, or SIGINT/SIGTERM not handled).
 STOPPED_EXIT_CODES = (0, -signal.SIGINT, -signal.SIGTERM)
@@ -572,6 +574,11 @@ class Run(Launcher):
         self.cpu_seconds: dict[str, float] = {}  # per process, while the run ran
         self._drained = threading.Condition()
         self._match_lock = threading.Lock()  # truth and bus frames come on different threads
+        # Real time: the buses run on the wall clock. The arbiter's clock origin and, per
+        # world tick, when it reached us, turn a frame's bus time into sim time.
+        self._rt_origin_ns: int | None = None
+        self._tick_mono: list[int] = []
+        self._tick_sim: list[int] = []
         self.finished = threading.Event()
         # Faults: (id, fault) in the order they were declared or injected; the world's last
         # clock tick; restarts due (sim ns, process name, down since sim ns).
@@ -711,6 +718,12 @@ class Run(Launcher):
         process faults (on zenoh's thread: a signal lands within the frame)."""
         from hil.faults import ProcessFault
 
+        if self._rt_origin_ns is not None:
+            with self._match_lock:
+                self._tick_mono.append(time.monotonic_ns())
+                self._tick_sim.append(t)
+                if len(self._tick_mono) > 2 * TICKS_KEPT:
+                    del self._tick_mono[:TICKS_KEPT], self._tick_sim[:TICKS_KEPT]
         with self._fault_lock:
             self.tick_ns = max(self.tick_ns, t)
             for fid, f in self.fault_schedule:
@@ -932,6 +945,24 @@ class Run(Launcher):
             return None
         return decoded if isinstance(decoded, dict) else None
 
+    def _sim_ns_of(self, bus_s: float) -> int:
+        """The sim time of a frame's bus timestamp (seconds). Lockstep: the same. Real
+        time: the bus runs on the wall clock, so the sim time of the last world tick that
+        reached us before it, plus the wall time since then at the run's factor (within
+        that frame)."""
+        t = round(bus_s * 1e9)
+        if self._rt_origin_ns is None:
+            return t
+        mono = self._rt_origin_ns + t
+        run = self.sc.data["run"]
+        frame_ns = int(run["frame_ms"]) * 1_000_000
+        with self._match_lock:
+            i = bisect.bisect_right(self._tick_mono, mono) - 1
+            if i < 0:
+                return self._tick_sim[0] if self._tick_sim else 0
+            since = round((mono - self._tick_mono[i]) * float(run["realtime_factor"]))
+            return self._tick_sim[i] + min(since, frame_ns - 1)
+
     def _on_estimates(self, channel: str, msg: Any) -> None:
         # The flight software's own estimates, compared with the truth of that frame.
         ranging = msg.arbitration_id == 0x413
@@ -945,16 +976,16 @@ class Run(Launcher):
             self.modes[channel] = mode
             self.events("mode", sail=channel, mode=mode,
                         mode_name=Mode(mode).name if mode in Mode._value2member_map_ else "?",
-                        sim_time_ns=round(msg.timestamp * 1e9))
+                        sim_time_ns=self._sim_ns_of(msg.timestamp))
         frame_ns = int(self.sc.data["run"]["frame_ms"]) * 1_000_000
-        frame_t = round(msg.timestamp * 1e9) // frame_ns * frame_ns
+        frame_t = self._sim_ns_of(msg.timestamp) // frame_ns * frame_ns
         with self._match_lock:
             truth = self.truth_by_time.get(frame_t)
             if truth is None:
                 # The world publishes a frame's truth once every actuator has spoken, which
                 # is after the estimates went out: keep them until it comes.
                 self.pending_estimates.setdefault(frame_t, []).append((channel, sig))
-                if len(self.pending_estimates) > 64:  # never matched (e.g. realtime): drop
+                if len(self.pending_estimates) > 64:  # never matched: drop the oldest
                     for k in sorted(self.pending_estimates)[:-32]:
                         del self.pending_estimates[k]
                 return
@@ -977,7 +1008,7 @@ class Run(Launcher):
                     device_resets=int(sig["DeviceResets"]),
                     last_reset_node=int(sig["LastResetNode"]),
                     spot_ratio=float(sig["SpotRatio"]),
-                    sim_time_ns=round(msg.timestamp * 1e9))
+                    sim_time_ns=self._sim_ns_of(msg.timestamp))
 
     def _on_agent(self, channel: str, msg: Any) -> None:
         # The Sail Agent's step report: which layer won and in which state, tallied per sail.
@@ -1129,6 +1160,8 @@ class Run(Launcher):
                     c = self._start_child(p, cfg_dir, log_dir)
                     self.events("process_start", name=p.name, role=p.role, pid=c.popen.pid)
                 self._await_ready(procs, alive, status_cond)
+                if self.sc.data["run"]["time_mode"] == "realtime":
+                    self._rt_origin_ns = self._arbiter_origin(session)
                 with self._fault_lock:  # injected before the start: in place for frame 0
                     self.session = session
                     for fid, f in self._pending_inject:
@@ -1427,6 +1460,24 @@ class Run(Launcher):
                                            - math.sqrt(sum(v * v for v in ball.vel_m_s)))
             out[b.name] = entry
         return out
+
+    def _arbiter_origin(self, session: Any) -> int | None:
+        """Real time: CLOCK_MONOTONIC at the buses' time 0 (one arbiter serves them all),
+        from its stats; None if it does not answer (sim times then stay bus times)."""
+        from hil.vcan.wire import stats_key, unpack_stats
+
+        ch = self.sc.sails[0]["name"] if self.sc.sails else None
+        if ch is None:
+            return None
+        for reply in session.get(stats_key(self.run_id, ch), timeout=5.0):
+            if reply.ok is None:
+                continue
+            try:
+                return int(unpack_stats(reply.ok.payload.to_bytes())["clock_origin_monotonic_ns"])
+            except (ValueError, KeyError, TypeError):
+                continue
+        self.events("no_clock_origin", channel=ch)
+        return None
 
     def _collect_bus_stats(self, session: Any) -> None:
         """Ask each bus's arbiter for its counters, bus load and fault log (once, at the end;

@@ -84,6 +84,28 @@ def test_flight_software_holds_theta_and_the_run_folder_is_complete(hil_bench) -
     assert all(m["first_kib"] <= m["max_kib"] >= m["last_kib"] for m in summary["memory"].values())
 
 
+def test_real_time_mode_paces_the_world_and_dates_bus_frames_in_sim_time(hil_bench) -> None:  # type: ignore[no-untyped-def]
+    bench: Bench = hil_bench(SINGLE, "run.duration_s=150", "run.time_mode=realtime",
+                             "run.realtime_factor=20")
+    assert bench.wait_done() == 0
+    out = bench.run.out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "finished" and summary["sim_seconds"] == 150.0
+    assert 15.0 <= summary["realtime_factor"] <= 20.5, "paced at 20x the wall clock"
+    rows = (out / "telemetry.csv").read_text().splitlines()
+    assert len(rows) == 1 + 150 * 2  # one row per body per tick
+    # The buses run on the wall clock. Dated in sim time by the world's ticks, the flight
+    # software's estimates meet the truth of their own frame: an estimate matched to the
+    # frame before or after would be off by the 1° a turn makes.
+    errs = summary["estimate_errors"]["sail0"]
+    assert errs["theta_deg"] is not None and errs["theta_deg"]["n"] >= 10
+    assert errs["theta_deg"]["max_abs"] < 0.01
+    assert errs["sun_distance_au"]["rms"] < 5e-3
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    modes = [e["sim_time_ns"] for e in events if e["event"] == "mode"]
+    assert modes and modes == sorted(modes) and 0 <= modes[0] and modes[-1] <= 150 * 10**9
+
+
 def test_same_scenario_and_seed_give_byte_identical_outputs(tmp_path: Path) -> None:
     outs = []
     for i in range(2):
