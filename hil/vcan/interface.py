@@ -483,11 +483,11 @@ class HilBus(can.BusABC):
             elif filters and not matches(msg):
                 continue  # filtered here, on arrival: the app is not even woken
             msgs.append((msg, t_end))
+        if self._origin_ns and msgs:
+            self._enqueue_at_ends(msgs)  # realtime: each at its end of frame
+            msgs = []
         if t_end:
             self.bus_time_ns = t_end
-        if self._origin_ns and msgs:
-            self._enqueue_at_ends(msgs)
-            return
         with self._rx_lock:
             if seq >= 0:
                 self._seen_seq = seq + 1
