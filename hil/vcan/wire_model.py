@@ -409,18 +409,7 @@ class WireModel:
         Deliveries come in wire order with consecutive ``seq``. Raises ValueError if
         ``t_ns`` is before the previous call's.
         """
-        if t_ns < self._now:
-            raise ValueError(f"time went backwards: advance({t_ns}) after {self._now}")
-        self._run(t_ns)
-        self._now = t_ns
-        self._log_windows(t_ns)
-        out: list[Delivery] = []
-        heap = self._heap
-        while heap and heap[0][0] <= t_ns:
-            t_end, _, t_start, sender, frame, to = heapq.heappop(heap)
-            out.append(Delivery(self._seq, t_start, t_end, sender, frame, to))
-            self._seq += 1
-        return out
+        return self._advance(t_ns, t_ns)
 
     def advance_started(self, t_ns: int) -> list[Delivery]:
         """Run the wire to ``t_ns`` like :meth:`advance`, but return every delivery already
@@ -432,14 +421,18 @@ class WireModel:
         receiver holds it until its ``t_end_ns``. Mix the two calls only in that order of
         time (what one returned, the other never returns again).
         """
+        return self._advance(t_ns, None)
+
+    def _advance(self, t_ns: int, ends_by: int | None) -> list[Delivery]:
+        """Run to ``t_ns``; pop the deliveries ending by ``ends_by`` (None: all decided)."""
         if t_ns < self._now:
-            raise ValueError(f"time went backwards: advance_started({t_ns}) after {self._now}")
+            raise ValueError(f"time went backwards: advance to {t_ns} after {self._now}")
         self._run(t_ns)
         self._now = t_ns
         self._log_windows(t_ns)
         out: list[Delivery] = []
         heap = self._heap
-        while heap:
+        while heap and (ends_by is None or heap[0][0] <= ends_by):
             t_end, _, t_start, sender, frame, to = heapq.heappop(heap)
             out.append(Delivery(self._seq, t_start, t_end, sender, frame, to))
             self._seq += 1
