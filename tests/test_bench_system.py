@@ -95,8 +95,9 @@ def test_real_time_mode_paces_the_world_and_dates_bus_frames_in_sim_time(hil_ben
     rows = (out / "telemetry.csv").read_text().splitlines()
     assert len(rows) == 1 + 150 * 2  # one row per body per tick
     # The buses run on the wall clock. Dated in sim time by the world's ticks, the flight
-    # software's estimates meet the truth of their own frame: an estimate matched to the
-    # frame before or after would be off by the 1° a turn makes.
+    # software's estimates meet the truth of their own frame: one matched to the frame
+    # before or after would be off by a whole step (0.5°) wherever the sail turned, about
+    # one frame in three while it holds θ.
     errs = summary["estimate_errors"]["sail0"]
     assert errs["theta_deg"] is not None and errs["theta_deg"]["n"] >= 10
     assert errs["theta_deg"]["max_abs"] < 0.01
