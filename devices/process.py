@@ -21,7 +21,7 @@ always in the picture, whatever the processes' timing.
 
 The actuator answers the world once per frame: when the frame's turning command comes, or,
 on a lockstep bench bus, when the bus has delivered everything up to the frame's end
-without one (a ``TIME`` event, ``wait_bus_time``): then NONE. A flight software that is
+without one (a ``TIME`` event, ``wait_bus_time_or_rx``): then NONE. A flight software that is
 dead, stopped or bus-off costs the world no wall-clock deadline, and the frame's outcome
 follows from the bus alone.
 """
@@ -439,12 +439,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         ticks: queue.SimpleQueue[int] = queue.SimpleQueue()
         wake_r, wake_w = os.pipe()
         os.set_blocking(wake_r, False)
-        # Lockstep actuator: the end of each ticked frame, watched for on the bus, and the
-        # ends the bus has reached (see the module docstring).
+        os.set_blocking(wake_w, False)
+
+        def wake() -> None:
+            # A byte wakes the main loop's select; a full pipe (bytes the loop has not read
+            # yet, as while the actuator waits on its bus) wakes it as well.
+            with contextlib.suppress(BlockingIOError):
+                os.write(wake_w, b"\x01")
+        # Lockstep actuator: the end of each ticked frame, which the main loop waits for on
+        # the bus, frames and bus time in one wait (see the module docstring).
         wait_bus_time = getattr(bus, "wait_bus_time", None)
-        watch = kind == "actuator" and dev.lockstep and wait_bus_time is not None
+        wait_either = getattr(bus, "wait_bus_time_or_rx", None)
+        watch = (kind == "actuator" and dev.lockstep and wait_bus_time is not None
+                 and wait_either is not None)
         frame_ends: queue.SimpleQueue[int] = queue.SimpleQueue()
-        ended: queue.SimpleQueue[int] = queue.SimpleQueue()
 
         def on_clock(sample: Any) -> None:
             try:
@@ -454,11 +462,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return
             if dev.synced:  # handled by the main loop, in bus order
                 ticks.put(tick.sim_time_ns)
-                os.write(wake_w, b"\x01")
+                wake()
             else:
                 dev.on_tick(tick.sim_time_ns)
                 if watch:
                     frame_ends.put(tick.sim_time_ns + dev.frame_ns)
+                    wake()
 
         def on_sense(payload: bytes) -> None:
             try:
@@ -507,7 +516,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 except Exception:
                     crashed.append(traceback.format_exc())
                     stop.set()
-                    os.write(wake_w, b"\x01")
+                    wake()
 
             return zenoh.handlers.Callback(guarded, indirect=False)
 
@@ -536,29 +545,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         subs.append(session.declare_subscriber(key(run, "ctl", "fault", sail, kind),
                                                of_payload(on_fault)))
 
-        def watch_frame_ends() -> None:
-            assert wait_bus_time is not None
-            while not stop.is_set():
-                try:
-                    end = frame_ends.get(timeout=0.2)
-                except queue.Empty:
-                    continue
-                while not stop.is_set():
-                    if wait_bus_time(end, 0.2):
-                        ended.put(end)
-                        os.write(wake_w, b"\x01")
-                        break
-
-        watcher = None
         if watch and wait_bus_time is not None:
             # TIME events from the first frame on: asked for, and known to the arbiter,
             # before this device says it is up (and so before the world's first tick).
             wait_bus_time(0, 0)
             bus.barrier()  # type: ignore[attr-defined]
-            watcher = threading.Thread(target=watch_frame_ends, name="frame-ends", daemon=True)
-            watcher.start()
         dev.warm_up()  # load compiled kernels now, not in the first frame
         token = session.liveliness().declare_token(key(run, "proc", cfg["name"]))
+        pending_end: int | None = None  # watch: the frame end waited for
         while not stop.is_set():
             if not (dev.synced or watch):
                 msg = bus.recv(timeout=0.2)
@@ -570,6 +564,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if not msg.is_error_frame:
                     dev.on_frame(msg)
                 continue
+            if watch and pending_end is None:
+                with contextlib.suppress(queue.Empty):
+                    pending_end = frame_ends.get_nowait()
+            if pending_end is not None:
+                assert wait_either is not None
+                # Woken by the frames on the way to the frame's end or by its TIME event
+                # (on zenoh's thread, no thread in between).
+                if wait_either(pending_end, 0.2):
+                    dev.take_queued()  # the frames up to the end came before its TIME event
+                    dev.on_frame_end(pending_end)
+                    pending_end = None
+                continue
             _wait_readable(bus, wake_r, 0.2)
             with contextlib.suppress(BlockingIOError):
                 os.read(wake_r, 4096)
@@ -579,16 +585,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 except queue.Empty:
                     break
                 dev.on_tick_synced(t)
-            while True:
-                try:
-                    end = ended.get_nowait()
-                except queue.Empty:
-                    break
-                dev.take_queued()  # the frames up to the end came before its TIME event
-                dev.on_frame_end(end)
         token.undeclare()
-        if watcher is not None:
-            watcher.join()
         for s in subs:
             s.undeclare()
     if crashed:
