@@ -392,6 +392,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         SunSensorImage,
         WireFormatError,
         clock_key,
+        direct_callback,
         key,
         zenoh_config,
     )
@@ -518,7 +519,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     stop.set()
                     wake()
 
-            return zenoh.handlers.Callback(guarded, indirect=False)
+            return direct_callback(guarded)
 
         def of_payload(cb: Callable[[bytes], None]) -> Any:
             return direct(lambda sample: cb(bytes(sample.payload)))

@@ -27,14 +27,16 @@ This module imports nothing from ``hil`` or ``devices`` (devices import it).
 
 from __future__ import annotations
 
+import ctypes
 import json
 import re
 import socket
 import struct
+import threading
 import uuid
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import zenoh
 
@@ -46,6 +48,7 @@ __all__ = [
     "NetworkRuleError",
     "WireFormatError",
     "clock_key",
+    "direct_callback",
     "free_tcp_port",
     "key",
     "loopback_endpoint",
@@ -176,6 +179,30 @@ def key(run: str, *parts: str) -> str:
                 "'-' (or exactly '*' / '**')"
             )
     return "/".join((ROOT, run, *parts))
+
+
+_thread_state = threading.local()
+
+
+def direct_callback(fn: Callable[[Any], None]) -> Any:
+    """A zenoh handler that runs ``fn`` on zenoh's own receiving thread (no hand-over to a
+    Python thread: what a lockstep round waits on).
+
+    zenoh's threads are not Python threads: on each call pyo3 makes a Python thread state
+    for the thread and deletes it afterwards, with its 16-KiB frame stack mapped and
+    unmapped (and the TLB flushed on every core) each time. Measured here, that was 13 of
+    the 65 µs of CPU each side spends on a round trip. So the first call on each of zenoh's
+    threads takes one more hold on the thread's state, never given back: the state then
+    lives as long as the thread, and later calls only take the GIL.
+    """
+
+    def run(sample: Any) -> None:
+        if not getattr(_thread_state, "kept", False):
+            ctypes.pythonapi.PyGILState_Ensure()  # this thread holds the GIL: a count only
+            _thread_state.kept = True
+        fn(sample)
+
+    return zenoh.handlers.Callback(run, indirect=False)
 
 
 def clock_key(run: str) -> str:

@@ -607,7 +607,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m envsim.world CONFIG.json``."""
     import zenoh
 
-    from envsim.wire import ClockTick, clock_key, key, zenoh_config
+    from envsim.wire import ClockTick, clock_key, direct_callback, key, zenoh_config
 
     args = list(sys.argv[1:] if argv is None else argv)
     if len(args) != 1:
@@ -676,7 +676,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 box.put_effect(parts[-2], parts[-1], payload)
 
         subs = [session.declare_subscriber(key(run, "act", "*", "actuator"),
-                                           zenoh.handlers.Callback(on_act, indirect=False)),
+                                           direct_callback(on_act)),
                 session.declare_subscriber(key(run, "ctl", "start"), on_start)]
 
         def on_hold(sample: Any) -> None:
@@ -706,7 +706,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                on_image_fault))
         for kind in sorted({k for _, k in effect_devices}):
             subs.append(session.declare_subscriber(
-                key(run, "act", "*", kind), zenoh.handlers.Callback(on_effect, indirect=False)))
+                key(run, "act", "*", kind), direct_callback(on_effect)))
         world.warm_up()
         token = session.liveliness().declare_token(key(run, "proc", "world"))
         with box.cond:

@@ -195,7 +195,7 @@ def _echo_main(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from envsim.wire import key, zenoh_config
+    from envsim.wire import direct_callback, key, zenoh_config
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -205,7 +205,7 @@ def _echo_main(args: argparse.Namespace) -> int:
         pub.put(sample.payload.to_bytes())
 
     sub = session.declare_subscriber(key(args.run, "bench", "ping"),
-                                     zenoh.handlers.Callback(answer, indirect=False))
+                                     direct_callback(answer))
     print("READY", flush=True)
     while not stop.wait(1.0):
         pass
@@ -221,7 +221,14 @@ def zenoh_round_trip_us(n: int = 2000) -> dict[str, float]:
     thread as the previous pong arrives, as the arbiter runs its rounds. µs, p50/p99."""
     import zenoh
 
-    from envsim.wire import free_tcp_port, key, loopback_endpoint, new_run_id, zenoh_config
+    from envsim.wire import (
+        direct_callback,
+        free_tcp_port,
+        key,
+        loopback_endpoint,
+        new_run_id,
+        zenoh_config,
+    )
 
     endpoint, run = loopback_endpoint(free_tcp_port()), new_run_id()
     session = zenoh.open(zenoh_config(listen=[endpoint], mode="router"))
@@ -256,7 +263,7 @@ def zenoh_round_trip_us(n: int = 2000) -> dict[str, float]:
             pub.put(struct.pack("<q", seq + 1))
 
         sub = session.declare_subscriber(key(run, "bench", "pong"),
-                                         zenoh.handlers.Callback(on_pong, indirect=False))
+                                         direct_callback(on_pong))
         guard = time.monotonic() + _GUARD_S
         with cond:
             while not state["done"]:

@@ -83,6 +83,7 @@ from envsim.wire import (
     ClockTick,
     NetworkRuleError,
     clock_key,
+    direct_callback,
     free_tcp_port,
     key,
     loopback_endpoint,
@@ -385,7 +386,7 @@ class _Bus:
             # there (a thread in between costs a wake-up per round).
             self.tx_sub = session.declare_subscriber(
                 tx_wildcard(self.run, self.channel),
-                zenoh.handlers.Callback(self._on_tx, indirect=False),
+                direct_callback(self._on_tx),
             )
         else:
             # Realtime: a Rust-side channel drained in batches by our tx thread, so a busy
@@ -398,20 +399,20 @@ class _Bus:
         liveliness = session.liveliness()
         self.node_sub = liveliness.declare_subscriber(
             node_token_wildcard(self.run, self.channel),
-            zenoh.handlers.Callback(self._on_token, indirect=False),
+            direct_callback(self._on_token),
             history=True,
         )
         self.fault_sub = session.declare_subscriber(
             fault_key(self.run, self.channel),
-            zenoh.handlers.Callback(self._on_fault, indirect=False),
+            direct_callback(self._on_fault),
         )
         self.pause_sub = session.declare_subscriber(
             pause_key(self.run, self.channel),
-            zenoh.handlers.Callback(self._on_pause, indirect=False),
+            direct_callback(self._on_pause),
         )
         self.stats_queryable = session.declare_queryable(
             stats_key(self.run, self.channel),
-            zenoh.handlers.Callback(self._on_stats_query, indirect=False),
+            direct_callback(self._on_stats_query),
         )
         self.token = liveliness.declare_token(arbiter_token_key(self.run, self.channel))
         self._entities = [self.token, self.stats_queryable, self.pause_sub, self.fault_sub,
@@ -994,7 +995,7 @@ class Arbiter:
         if self.config.mode == "lockstep":
             self._clock_sub = self.session.declare_subscriber(
                 clock_key(self.config.run),
-                zenoh.handlers.Callback(self._on_clock, indirect=False),
+                direct_callback(self._on_clock),
             )
         for bus in self.buses.values():
             bus.declare(self.session)

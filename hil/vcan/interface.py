@@ -83,7 +83,7 @@ from typing import Any
 import can
 import zenoh
 
-from envsim.wire import NetworkRuleError, key, loopback_endpoint, zenoh_config
+from envsim.wire import NetworkRuleError, direct_callback, key, loopback_endpoint, zenoh_config
 from hil import VcanError, WireFormatError
 from hil.vcan.bits import CAN_FD_LENGTHS
 from hil.vcan.confinement import (
@@ -364,11 +364,11 @@ class HilBus(can.BusABC):
         self._entities.append(session.declare_subscriber(
             rx_key(self.run, self.channel) if self._route == ROUTE_ALL
             else node_rx_key(self.run, self.channel, self.node, self._session_id),
-            zenoh.handlers.Callback(self._on_sample, indirect=False),
+            direct_callback(self._on_sample),
         ))
         self._entities.append(session.liveliness().declare_subscriber(
             arbiter_token_key(self.run, self.channel),
-            zenoh.handlers.Callback(self._on_arbiter_token, indirect=False),
+            direct_callback(self._on_arbiter_token),
         ))
         # Subscribed first, token second: the ATTACHED event cannot pass us by.
         self._entities.append(session.liveliness().declare_token(
