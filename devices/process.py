@@ -9,7 +9,11 @@ Frames a device schedules for a later bus time carry it in ``Message.timestamp``
 bench's bus (``interface="hil"``) that is the frame's transmit time, as SocketCAN's
 SO_TXTIME. After handling a tick the device promises the bus it will send nothing more
 before the next tick (``bus.lockstep_ready``), which lets the lockstep arbiter run ahead.
-Other buses have neither feature and send at once.
+In real time (the bench's real-time bus, SocketCAN) a frame goes out when the wall clock
+reaches its time: the last world tick's arrival plus the sim time from that tick to the
+frame, divided by the run's real-time factor (:class:`TimedSender`). So a sun record
+scheduled 10 ms after the tick follows the clock's beacon of that tick, as on a real bus,
+instead of racing it.
 
 Devices that act on the world other than by turning (their logic has ``take_effects``:
 the stereo rig, the LEDs, the shutters) handle the world's ticks in their main loop, in bus
@@ -29,6 +33,7 @@ follows from the bus alone.
 from __future__ import annotations
 
 import contextlib
+import heapq
 import json
 import os
 import queue
@@ -60,6 +65,57 @@ EXIT_INTERNAL_ERROR = 70  # EX_SOFTWARE: a bug in the device logic ended the pro
 EFFECT_KINDS = ("led", "shutter", "stereo")
 CATCH_UP_POLL_S = 0.0005  # a bus without wait_bus_time_or_rx: poll while catching up
 CATCH_UP_LIMIT_S = 10.0
+
+
+def due_mono_ns(at_ns: int, tick_sim_ns: int, tick_mono_ns: int, factor: float) -> int:
+    """Real time: the CLOCK_MONOTONIC instant of sim time ``at_ns``, from the tick at sim
+    ``tick_sim_ns`` that arrived at ``tick_mono_ns``, the world running ``factor`` times
+    faster than the wall clock."""
+    return tick_mono_ns + round((at_ns - tick_sim_ns) / factor)
+
+
+class TimedSender:
+    """Real time: frames held until their instant on CLOCK_MONOTONIC, then sent (``send``),
+    in time order, those due at one instant in the order they were queued. One thread,
+    which sleeps until the next is due; frames still held when it closes are dropped."""
+
+    def __init__(self, send: Callable[[can.Message], None]) -> None:
+        self._send = send
+        self._heap: list[tuple[int, int, can.Message]] = []
+        self._seq = 0
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="timed-tx", daemon=True)
+        self._thread.start()
+
+    def put(self, due_mono_ns: int, msg: can.Message) -> None:
+        with self._cond:
+            heapq.heappush(self._heap, (due_mono_ns, self._seq, msg))
+            self._seq += 1
+            self._cond.notify()
+
+    def held(self) -> int:
+        with self._cond:
+            return len(self._heap)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._closed:
+                    wait_ns = self._heap[0][0] - time.monotonic_ns() if self._heap else None
+                    if wait_ns is not None and wait_ns <= 0:
+                        break
+                    self._cond.wait(None if wait_ns is None else wait_ns / 1e9)
+                if self._closed:
+                    return
+                msg = heapq.heappop(self._heap)[2]
+            self._send(msg)
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout=5.0)
 
 
 def make_device(kind: str, cfg: dict[str, Any]) -> DeviceNode:
@@ -159,6 +215,11 @@ class DeviceProcess:
         # elsewhere (realtime, SocketCAN) it is not sim time, so use the last tick's.
         self.lockstep = getattr(getattr(bus, "mode", None), "name", "") == "LOCKSTEP"
         self.last_tick_ns = 0
+        # Real time: frames scheduled after the tick wait for their wall-clock instant.
+        factor = cfg.get("realtime_factor")
+        self.realtime_factor = None if self.lockstep or not factor else float(factor)
+        self.tick_mono_ns: int | None = None  # when the tick at last_tick_ns arrived
+        self.timed = TimedSender(self._send_now) if self.realtime_factor else None
         # Faults this device applies to itself (declared in the config, or injected on its
         # control key): see devices.fault_hooks.
         self.faults = FaultSet(self.logic.db, [FaultSpec.from_json(d)
@@ -199,16 +260,38 @@ class DeviceProcess:
     def _base_drift(self) -> float:
         return float(self.cfg.get("clock_drift_ppm", 0.0))
 
+    def _tick_at(self, sim_ns: int) -> None:
+        """The world's frame at ``sim_ns`` has begun (a tick or a frame's image came)."""
+        if sim_ns > self.last_tick_ns or self.tick_mono_ns is None:
+            self.last_tick_ns = sim_ns
+            self.tick_mono_ns = time.monotonic_ns()
+
     def send(self, outs: list[Out]) -> None:
-        """Send frames, each at its scheduled bus time where the bus supports it."""
+        """Send frames, each at its scheduled bus time where the bus supports it; in real
+        time, each when the wall clock reaches its scheduled time."""
         outs = self.faults.filter(outs, self.last_tick_ns)
         for o in outs:
             if o.at_ns is not None:
                 o.msg.timestamp = o.at_ns / NS
-            try:
-                self.bus.send(o.msg)
-            except can.CanError:
-                self.logic.rejected += 1  # counted; the bus said no (bus-off, full queue)
+                if self.timed is not None and self.tick_mono_ns is not None:
+                    assert self.realtime_factor is not None
+                    due = due_mono_ns(o.at_ns, self.last_tick_ns, self.tick_mono_ns,
+                                      self.realtime_factor)
+                    if due > time.monotonic_ns():
+                        self.timed.put(due, o.msg)
+                        continue
+            self._send_now(o.msg)
+
+    def _send_now(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            self.logic.rejected += 1  # counted; the bus said no (bus-off, full queue)
+
+    def close(self) -> None:
+        """Stop sending held frames (real time; the rest are dropped)."""
+        if self.timed is not None:
+            self.timed.close()
 
     def warm_up(self) -> None:
         """Load the device's compiled on-board processing now (:func:`warm_up_logic`)."""
@@ -223,6 +306,7 @@ class DeviceProcess:
         """A world frame starts (clock and actuator)."""
         with self.lock:
             self.last_tick_ns = sim_ns
+            self.tick_mono_ns = time.monotonic_ns()
             self.advance_faults(sim_ns)
             logic = self.logic
             if isinstance(logic, ClockDevice | ActuatorDevice):
@@ -283,7 +367,7 @@ class DeviceProcess:
         """A world frame starts, for a device with effects: catch up, tick, publish."""
         self.catch_up(sim_ns)
         with self.lock:
-            self.last_tick_ns = max(self.last_tick_ns, sim_ns)
+            self._tick_at(sim_ns)
             self.advance_faults(sim_ns)
             logic: Any = self.logic
             if not isinstance(logic, SunSensorDevice):
@@ -338,7 +422,7 @@ class DeviceProcess:
     def on_image(self, img: Any) -> None:
         """A sun-sensor exposure arrives (sun sensor)."""
         with self.lock:
-            self.last_tick_ns = max(self.last_tick_ns, img.sim_time_ns)
+            self._tick_at(img.sim_time_ns)
             self.advance_faults(img.sim_time_ns)
             logic = self.logic
             if img.width == 0 or img.height == 0:
@@ -589,6 +673,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         token.undeclare()
         for s in subs:
             s.undeclare()
+        dev.close()
     if crashed:
         print(f"{cfg['name']}: internal error, the device stops:\n{crashed[0]}",
               file=sys.stderr, flush=True)

@@ -95,6 +95,9 @@ def device_config(sc: Scenario, sail: dict[str, Any], kind: str, run: str,
         "run": run,
         "endpoint": endpoint,
         "frame_ns": int(sc.data["run"]["frame_ms"]) * 1_000_000,
+        # real time: frames go out at the wall-clock instant of their sim time
+        "realtime_factor": (float(sc.data["run"]["realtime_factor"])
+                            if sc.data["run"]["time_mode"] == "realtime" else None),
         "clock_offset_ns": round(sail["clock_offset_s"] * NS),
         "clock_drift_ppm": sail["clock_drift_ppm"],
         "params": dict(sail.get(kind, {})),

@@ -107,6 +107,42 @@ def test_real_time_mode_paces_the_world_and_dates_bus_frames_in_sim_time(hil_ben
     assert modes and modes == sorted(modes) and 0 <= modes[0] and modes[-1] <= 150 * 10**9
 
 
+def test_real_time_devices_keep_the_icds_timing_so_the_flight_software_holds(hil_bench) -> None:  # type: ignore[no-untyped-def]
+    # In real time a device sends each frame at the wall-clock instant of its sim time, so
+    # on the bus each second goes as in the ICD, and as in lockstep: the clock's sync and
+    # its follow-up, then the sun record 10 ms after the tick, then one turn command. Sent
+    # as soon as made instead, the record raced the beacon: the flight software stepped
+    # twice in some seconds, saw TIME_SKEW, and fell from HOLD to SEARCH and SAFE.
+    bench: Bench = hil_bench(SINGLE, "run.duration_s=75", "run.time_mode=realtime",
+                             "run.realtime_factor=4")
+    assert bench.wait_done() == 0
+    out = bench.run.out
+    ids = [int(line.split()[2].split("#")[0], 16)
+           for line in (out / "can" / "sail0.log").read_text().splitlines()]
+    seconds: list[list[int]] = []  # the frames after each sync, up to the next
+    for frame_id in ids:
+        if frame_id == 0x010:
+            seconds.append([])
+        elif seconds:
+            seconds[-1].append(frame_id)
+    seconds = seconds[1:-1]  # whole seconds only
+    assert len(seconds) >= 70
+
+    def icd_order(s: list[int]) -> bool:
+        return (0x011 in s and 0x240 in s and 0x0B0 in s
+                and s.index(0x011) < s.index(0x240) < s.index(0x0B0))
+
+    in_order = sum(icd_order(s) for s in seconds)
+    one_turn = sum(s.count(0x0B0) == 1 for s in seconds)
+    assert in_order >= 0.95 * len(seconds), f"{in_order} of {len(seconds)} seconds in order"
+    assert one_turn >= 0.95 * len(seconds), f"{one_turn} of {len(seconds)} with one turn"
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    modes = [e["mode_name"] for e in events if e["event"] == "mode"]
+    assert [m for m in modes if m != "BOOT"] == ["SEARCH", "HOLD"], modes
+    skews = [e for e in events if e["event"] == "health" and "TIME_SKEW" in e["flag_names"]]
+    assert not skews
+
+
 def test_same_scenario_and_seed_give_byte_identical_outputs(tmp_path: Path) -> None:
     outs = []
     for i in range(2):

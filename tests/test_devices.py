@@ -247,3 +247,47 @@ def test_sun_sensor_standby_stops_sun_records_and_safe_rejects_config() -> None:
     # NMT reset: power-on configuration again.
     dev.on_frame(codec.encode("NMT_NodeCmd", TargetNodeId=4, Command=1, Magic=0xA55A), 3 * NS + 1)
     assert _sun_status(dev, codec, 4 * NS)["Mode"] == 1
+
+
+def test_real_time_frames_wait_for_their_instant_and_keep_their_order() -> None:
+    """TimedSender: each frame goes when CLOCK_MONOTONIC reaches its instant, never before;
+    in time order, and those due together in the order they were queued."""
+    import threading
+    import time
+
+    from devices.process import TimedSender, due_mono_ns
+
+    # 10 ms of sim after a tick that came at t0, the world at 4x: 2.5 ms of wall later
+    assert due_mono_ns(5_010_000_000, 5_000_000_000, 7_000, 4.0) == 7_000 + 2_500_000
+    sent: list[tuple[int, int]] = []
+    done = threading.Event()
+
+    def send(msg: can.Message) -> None:
+        sent.append((msg.arbitration_id, time.monotonic_ns()))
+        if len(sent) == 4:
+            done.set()
+
+    tx = TimedSender(send)
+    t0 = time.monotonic_ns()
+    due = {1: t0 + 30_000_000, 2: t0 + 10_000_000, 3: t0 + 20_000_000, 4: t0 + 20_000_000}
+    try:
+        for frame_id, at in due.items():
+            tx.put(at, can.Message(arbitration_id=frame_id))
+        assert done.wait(5.0), sent
+    finally:
+        tx.close()
+    assert [i for i, _ in sent] == [2, 3, 4, 1]
+    assert all(t >= due[i] for i, t in sent)
+    assert tx.held() == 0
+
+
+def test_frames_held_when_the_sender_closes_are_dropped_not_sent() -> None:
+    import time
+
+    from devices.process import TimedSender
+
+    sent: list[can.Message] = []
+    tx = TimedSender(sent.append)
+    tx.put(time.monotonic_ns() + 60 * NS, can.Message(arbitration_id=1))
+    tx.close()
+    assert sent == [] and tx.held() == 1
