@@ -219,7 +219,7 @@ class DeviceProcess:
         factor = cfg.get("realtime_factor")
         self.realtime_factor = None if self.lockstep or not factor else float(factor)
         self.tick_mono_ns: int | None = None  # when the tick at last_tick_ns arrived
-        self.timed = TimedSender(self._send_now) if self.realtime_factor else None
+        self.timed = TimedSender(self._send_held) if self.realtime_factor else None
         # Faults this device applies to itself (declared in the config, or injected on its
         # control key): see devices.fault_hooks.
         self.faults = FaultSet(self.logic.db, [FaultSpec.from_json(d)
@@ -287,6 +287,11 @@ class DeviceProcess:
             self.bus.send(msg)
         except can.CanError:
             self.logic.rejected += 1  # counted; the bus said no (bus-off, full queue)
+
+    def _send_held(self, msg: can.Message) -> None:
+        """A held frame's instant came (TimedSender's thread)."""
+        with self.lock:
+            self._send_now(msg)
 
     def close(self) -> None:
         """Stop sending held frames (real time; the rest are dropped)."""

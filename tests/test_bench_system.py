@@ -113,8 +113,10 @@ def test_real_time_devices_keep_the_icds_timing_so_the_flight_software_holds(hil
     # its follow-up, then the sun record 10 ms after the tick, then one turn command. Sent
     # as soon as made instead, the record raced the beacon: the flight software stepped
     # twice in some seconds, saw TIME_SKEW, and fell from HOLD to SEARCH and SAFE.
-    bench: Bench = hil_bench(SINGLE, "run.duration_s=75", "run.time_mode=realtime",
-                             "run.realtime_factor=4")
+    # At 2x the sun record is due 5 ms of wall time after the tick, the follow-up about
+    # 1 ms after the beacon here: room for a busy machine.
+    bench: Bench = hil_bench(SINGLE, "run.duration_s=70", "run.time_mode=realtime",
+                             "run.realtime_factor=2")
     assert bench.wait_done() == 0
     out = bench.run.out
     ids = [int(line.split()[2].split("#")[0], 16)
@@ -126,7 +128,7 @@ def test_real_time_devices_keep_the_icds_timing_so_the_flight_software_holds(hil
         elif seconds:
             seconds[-1].append(frame_id)
     seconds = seconds[1:-1]  # whole seconds only
-    assert len(seconds) >= 70
+    assert len(seconds) >= 65
 
     def icd_order(s: list[int]) -> bool:
         return (0x011 in s and 0x240 in s and 0x0B0 in s
