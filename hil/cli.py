@@ -358,6 +358,10 @@ def _run(args: argparse.Namespace) -> int:
     if out.exists() and any(out.iterdir()):
         print(f"hil run: {out} exists and is not empty; give another --out", file=sys.stderr)
         return 2
+    from hil.topology import realtime_warnings
+
+    for warning in realtime_warnings(sc):
+        print(f"hil run: warning: {warning}", file=sys.stderr)
     run = Run(sc, out)
     status = run.execute()
     s: dict[str, Any] = run.summary

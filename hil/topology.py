@@ -24,6 +24,38 @@ DEVICE_RX_IDS = {"sunsensor": (0x000, 0x0C0), "actuator": (0x000, 0x0B0),
                  "stereo": (0x000, 0x0E0, 0x0E1, 0x701)}
 
 
+# Real time: how long the bench takes, in wall time, to answer a frame (a clock's follow-up
+# to its own sync: 1.0 ms at the median, 1.6 ms at most here on a quiet machine).
+REALTIME_ANSWER_MS = 2.0
+
+
+def realtime_warnings(sc: Scenario) -> list[str]:
+    """Real time: the sails whose ICD timing the bench cannot keep at the run's factor.
+
+    A sun record is due ``latency_ms`` of sim time after its tick, after the clock's
+    beacon and its follow-up; the follow-up takes the bench ``REALTIME_ANSWER_MS`` of wall
+    time. Where the record's latency divided by the factor is shorter, the follow-up may
+    come after it, and the flight software sees the second out of the ICD's order."""
+    r = sc.data["run"]
+    if r["time_mode"] != "realtime":
+        return []
+    factor = float(r["realtime_factor"])
+    out = []
+    for sail in sc.sails:
+        if "sunsensor" not in sail["devices"] or "clock" not in sail["devices"]:
+            continue
+        latency_ms = float(sail["sunsensor"]["latency_ms"])
+        if latency_ms / factor < REALTIME_ANSWER_MS:
+            out.append(
+                f"real time at {factor:g}x: {sail['name']}'s sun record comes "
+                f"{latency_ms:g} ms of sim time after its tick, {latency_ms / factor:.2f} ms "
+                f"of wall time, but the bench takes about {REALTIME_ANSWER_MS:g} ms to send "
+                "the clock's follow-up: the record may come first and the flight software "
+                f"see its second out of the ICD's order (at most "
+                f"{latency_ms / REALTIME_ANSWER_MS:g}x keeps it)")
+    return out
+
+
 def flash_link(sc: Scenario) -> bool:
     """Whether any sail carries LEDs: then every sun sensor also reads flashes."""
     return any("led" in s["devices"] for s in sc.sails)

@@ -112,3 +112,21 @@ def test_scenario_as_run_round_trips(tmp_path: Path) -> None:
 @pytest.mark.parametrize("path", sorted((ROOT / "scenarios").glob("*.toml")), ids=lambda p: p.name)
 def test_every_shipped_scenario_validates(path: Path) -> None:
     load(path)
+
+
+@pytest.mark.parametrize(("overrides", "warned"), [
+    ((), False),  # lockstep
+    (("run.time_mode=realtime", "run.realtime_factor=4"), False),  # 10 ms / 4 = 2.5 ms
+    (("run.time_mode=realtime", "run.realtime_factor=20"), True),  # 0.5 ms
+    (("run.time_mode=realtime", "run.realtime_factor=20", "sail.0.sunsensor.latency_ms=40"),
+     False),  # 2 ms
+])
+def test_real_time_too_fast_for_the_icds_timing_is_said_before_the_run(
+        overrides: tuple[str, ...], warned: bool) -> None:
+    from hil.topology import realtime_warnings
+
+    warnings = realtime_warnings(load(ROOT / "scenarios" / "single-sail.toml", overrides))
+    assert len(warnings) == int(warned), warnings
+    if warned:
+        assert "sail0" in warnings[0] and "0.50 ms of wall time" in warnings[0]
+        assert "at most 5x keeps it" in warnings[0]
