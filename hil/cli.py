@@ -188,6 +188,8 @@ def _canbus_args(p: argparse.ArgumentParser) -> None:
                    help="lockstep: wall seconds to wait for a node before going on (10)")
     p.add_argument("--faults", metavar="FILE",
                    help="JSON list of scenario [[fault]] tables to install at start")
+    p.add_argument("--no-local-links", action="store_true",
+                   help="serve nodes over zenoh only, no Unix socket for nodes on this host")
 
 
 def load_faults(path: str) -> tuple[tuple[str, Any], ...]:
@@ -221,6 +223,7 @@ def _canbus(args: argparse.Namespace) -> int:
         frame_ns=args.frame_ms * 1_000_000, quantum_ns=args.quantum_us * 1000,
         barrier_deadline_s=args.barrier_deadline,
         faults=load_faults(args.faults) if args.faults else (),
+        local_links=not args.no_local_links,
     )
 
     def hint(arbiter: Arbiter) -> None:

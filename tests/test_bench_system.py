@@ -146,15 +146,20 @@ def test_real_time_devices_keep_the_icds_timing_so_the_flight_software_holds(hil
 
 
 def test_same_scenario_and_seed_give_byte_identical_outputs(tmp_path: Path) -> None:
+    # Twice as the bench runs by default (every bus node on its local link), and once with
+    # every node's frames on zenoh: how frames travel changes nothing on the wire.
     outs = []
-    for i in range(2):
+    for i, transport in enumerate(("auto", "auto", "zenoh")):
         out = tmp_path / f"run{i}"
         subprocess.run([sys.executable, "-m", "hil", "run", DEMO, "--no-report", "--set",
                         "run.duration_s=25", "--out", str(out)], check=True, timeout=240,
-                       stdin=subprocess.DEVNULL, capture_output=True)
+                       stdin=subprocess.DEVNULL, capture_output=True,
+                       env={**os.environ, "HIL_VCAN_TRANSPORT": transport})
         outs.append(out)
     for name in ("telemetry.csv", "can/slow.log", "can/fast.log"):
         assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
+        assert (outs[0] / name).read_bytes() == (outs[2] / name).read_bytes(), (
+            f"{name}: zenoh transport")
 
 
 def test_a_killed_process_is_reported_and_nothing_is_left_behind(hil_bench) -> None:  # type: ignore[no-untyped-def]

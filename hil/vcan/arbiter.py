@@ -2,12 +2,14 @@
 
 Every frame of a bus goes through its arbiter. Nodes (python-can ``HilBus`` instances in
 any process) connect to the arbiter's zenoh router as clients and publish their frames on
-their own ``tx`` key; the arbiter submits them to a :class:`~hil.vcan.wire_model.WireModel`,
-which arbitrates, accounts bit time and error counters, and the arbiter republishes the
-deliveries, batched: on the bus's ``rx`` key for nodes that take every frame, and on each
-other node's own key only the deliveries its filters pass (its "route", see
-:mod:`hil.vcan.wire`). One publisher in wire order: every node sees the frames it takes
-in the same order as every other node; recorders read the ``log`` key.
+their own ``tx`` key (a node on this host sends and receives them on its local link
+instead, a Unix socket: :mod:`hil.vcan.local`; everything below holds for both); the
+arbiter submits them to a :class:`~hil.vcan.wire_model.WireModel`, which arbitrates,
+accounts bit time and error counters, and the arbiter republishes the deliveries, batched:
+on the bus's ``rx`` key for nodes that take every frame, and on each other node's own key
+only the deliveries its filters pass (its "route", see :mod:`hil.vcan.wire`). One publisher
+in wire order: every node sees the frames it takes in the same order as every other node;
+recorders read the ``log`` key.
 
 Bus time, integer ns, comes from one of two clocks:
 
@@ -92,6 +94,7 @@ from envsim.wire import (
 from envsim.wire import WireFormatError as EnvsimWireFormatError
 from hil import ConfigError, WireFormatError
 from hil.vcan import bits
+from hil.vcan.local import ArbiterLink, LocalListener, local_address
 from hil.vcan.wire import (
     KIND_BARRIER,
     KIND_BUNDLE,
@@ -112,6 +115,7 @@ from hil.vcan.wire import (
     fault_key,
     filters_match,
     iter_bundle,
+    local_key,
     log_key,
     node_rx_key,
     node_token_wildcard,
@@ -172,6 +176,8 @@ class ArbiterConfig:
     :ivar barrier_deadline_s: lockstep: wall seconds to wait for nodes to catch up before
         the arbiter goes on without them (counted as a missed barrier, logged).
     :ivar faults: FaultRule objects to install on every bus named in them at start.
+    :ivar local_links: also serve nodes on this host over a Unix socket per bus
+        (:mod:`hil.vcan.local`); False: zenoh only.
     """
 
     channels: tuple[str, ...]
@@ -187,6 +193,7 @@ class ArbiterConfig:
     quantum_ns: int = 1_000_000
     barrier_deadline_s: float = 10.0
     faults: tuple[Any, ...] = ()
+    local_links: bool = True
 
     def __post_init__(self) -> None:
         if not self.channels:
@@ -362,6 +369,14 @@ class _Bus:
         self._entities: list[Any] = []
         self._session: zenoh.Session | None = None
         self._node_pubs: dict[str, Any] = {}  # own-route keys → publishers (publisher only)
+        # Local links (hil.vcan.local): a node's own-stream key → its socket, from its HELLO
+        # on; and the attached rx-stream nodes that read it on a socket. Replaced, never
+        # changed in place (the round reads them outside the lock).
+        self.listener: LocalListener | None = None
+        self.links: dict[str, ArbiterLink] = {}
+        self.links_all: tuple[ArbiterLink, ...] = ()
+        self.zenoh_all = 0  # attached rx-stream nodes that read it on zenoh
+        self.local_links_refused = 0
         # Lockstep: one round at a time, whichever thread runs it (see _step).
         self._step_lock = threading.Lock()
         self._waiting_since: float | None = None  # wall time the last round went out
@@ -414,9 +429,17 @@ class _Bus:
             stats_key(self.run, self.channel),
             direct_callback(self._on_stats_query),
         )
-        self.token = liveliness.declare_token(arbiter_token_key(self.run, self.channel))
-        self._entities = [self.token, self.stats_queryable, self.pause_sub, self.fault_sub,
+        self._entities = [self.stats_queryable, self.pause_sub, self.fault_sub,
                           self.node_sub, self.tx_sub, self.pub, self.log_pub]
+        if self.arbiter.config.local_links:
+            self.listener = LocalListener(
+                local_address(self.run, self.channel), self._on_hello, self._on_local,
+                self._on_link_gone, self._on_bad_link, name=f"arbiter-{self.channel}-local")
+            self._entities.insert(0, session.declare_queryable(
+                local_key(self.run, self.channel), direct_callback(self._on_local_query)))
+        # Last: a node that sees this token finds everything above in place.
+        self.token = liveliness.declare_token(arbiter_token_key(self.run, self.channel))
+        self._entities.insert(0, self.token)
 
     def _declare_pub(self, key_expr: str) -> Any:
         assert self._session is not None
@@ -432,6 +455,8 @@ class _Bus:
         loops = [(self._schedule_loop, "sched")]
         if self.clock.mode is Mode.REALTIME:
             loops.insert(0, (self._tx_loop, "tx"))
+        if self.listener is not None:
+            self.listener.start()
         for target, name in loops:
             t = threading.Thread(target=target, name=f"arbiter-{self.channel}-{name}",
                                  daemon=True)
@@ -448,6 +473,8 @@ class _Bus:
             with contextlib.suppress(zenoh.ZError):
                 ent.undeclare()  # the tx subscriber's undeclare ends the tx thread's recv()
         self._node_pubs.clear()
+        if self.listener is not None:
+            self.listener.close()  # its nodes see their sockets close
         for t in self._threads:
             t.join(timeout=5)
 
@@ -465,17 +492,24 @@ class _Bus:
             now = self.model.now_ns
             r = self.attached.get(name)
             owner = r.session_id if r is not None else None
+            link = self.links.get(own_key)
             if put:
                 if owner == session_id:
                     return  # the same token reported twice
                 if owner is not None:
                     self.refused += 1
-                    self.events.append((own_key if own else None, BusEvent(
+                    # A refused node on a local link hears it there, whatever its route.
+                    self.events.append((own_key if own or link is not None else None, BusEvent(
                         EventKind.REFUSED, 0, name, now, detail=session_id)))
                     log.warning("%s: refused a second node named %r", self.channel, name)
                 else:
                     self.model.attach(name)
                     self.attached[name] = _Route(session_id, own, own_key)
+                    if not own:
+                        if link is not None:
+                            self.links_all = (*self.links_all, link)
+                        else:
+                            self.zenoh_all += 1
                     node_id = self.node_ids.get(name)
                     if node_id is None:
                         node_id = self.node_ids[name] = self._next_id
@@ -488,14 +522,26 @@ class _Bus:
                         cfg.data_bitrate_bps or 0, self.clock.mode, session_id,
                         self.clock.origin_monotonic_ns if realtime else 0)))
             elif owner == session_id:
-                self.model.detach(name)
-                del self.attached[name]
-                self.idle.pop(name, None)
-                self.events.append((None, BusEvent(EventKind.DETACHED, self.node_ids[name],
-                                                   name, now)))
+                self._detach_locked(name)
             else:
                 return  # a refused duplicate went away
         self._kick()
+
+    def _detach_locked(self, name: str) -> None:
+        """Take an attached node off the bus (its token went, or its local link closed)."""
+        self.model.detach(name)
+        r = self.attached.pop(name)
+        link = self.links.get(r.key)
+        if not r.own:
+            if link is not None:
+                self.links_all = tuple(x for x in self.links_all if x is not link)
+            else:
+                self.zenoh_all -= 1
+        if link is not None:
+            self.links = {k: v for k, v in self.links.items() if k != r.key}
+        self.idle.pop(name, None)
+        self.events.append((None, BusEvent(EventKind.DETACHED, self.node_ids[name], name,
+                                           self.model.now_ns)))
 
     def _on_fault(self, sample: zenoh.Sample) -> None:
         try:
@@ -556,8 +602,71 @@ class _Bus:
         self._take((sample,))
         self._step()
 
+    # -- local links ------------------------------------------------------------------------
+
+    def _on_local_query(self, query: zenoh.Query) -> None:
+        """Where this bus's local link listens (a node on this host connects there)."""
+        if self.listener is not None:
+            query.reply(query.key_expr, self.listener.address.encode())
+
+    def _on_hello(self, link: ArbiterLink, hello: dict[str, str]) -> str | None:
+        """A node opens a local link: accept it for its own-stream key, or say why not."""
+        if hello["run"] != self.run or hello["channel"] != self.channel:
+            with self.lock:
+                self.local_links_refused += 1
+            return (f"this link serves run {self.run!r} channel {self.channel!r}, not run "
+                    f"{hello['run']!r} channel {hello['channel']!r}")
+        try:
+            own_key = node_rx_key(self.run, self.channel, hello["node"], hello["session"])
+        except NetworkRuleError as exc:
+            with self.lock:
+                self.local_links_refused += 1
+            return str(exc)
+        with self.lock:
+            if own_key in self.links:
+                self.local_links_refused += 1
+                return f"node {hello['node']!r} of session {hello['session']} has a link already"
+            self.links = {**self.links, own_key: link}
+        return None
+
+    def _on_local(self, items: list[tuple[str, bytes]]) -> None:
+        """Messages from local links (their listener's thread), as from the tx key."""
+        if self._take_payloads(items) and self.clock.mode is Mode.REALTIME:
+            self.wake.set()
+        elif self.clock.mode is Mode.LOCKSTEP:
+            self._step()
+
+    def _on_link_gone(self, link: ArbiterLink) -> None:
+        """A local link closed: its node shut down or died. Everything it sent came before
+        the close, so it is detached now (its token's withdrawal, later, finds it gone)."""
+        hello = link.hello
+        if hello is None:
+            return
+        own_key = node_rx_key(self.run, self.channel, hello["node"], hello["session"])
+        with self.lock:
+            if self.links.get(own_key) is not link:
+                return
+            r = self.attached.get(hello["node"])
+            if r is not None and r.key == own_key:
+                self._detach_locked(hello["node"])
+            else:
+                self.links = {k: v for k, v in self.links.items() if k != own_key}
+        self._kick()
+
+    def _on_bad_link(self) -> None:
+        with self.lock:
+            self.malformed_payloads += 1
+            self.local_links_refused += 1
+
     def _take(self, samples: Iterable[zenoh.Sample]) -> bool:
-        """Decode and apply nodes' tx messages; True if the scheduler should act now."""
+        """Decode and apply nodes' tx messages from zenoh; True if the scheduler should act
+        now."""
+        return self._take_payloads(
+            [(str(s.key_expr).rpartition("/")[2], s.payload.to_bytes()) for s in samples])
+
+    def _take_payloads(self, items: Iterable[tuple[str, bytes]]) -> bool:
+        """Decode and apply nodes' messages, as (node, payload); True if the scheduler
+        should act now."""
         model = self.model
         ok = SubmitStatus.OK
         realtime = self.clock.mode is Mode.REALTIME
@@ -576,9 +685,7 @@ class _Bus:
             else:
                 decoded.append((node, TxBatch.unpack(payload).frames))
 
-        for s in samples:
-            node = str(s.key_expr).rpartition("/")[2]
-            payload = s.payload.to_bytes()
+        for node, payload in items:
             try:
                 if payload[:1] == _BUNDLE_KIND:
                     for part in iter_bundle(payload):
@@ -722,10 +829,18 @@ class _Bus:
         session closed under us while shutting down. Only the scheduler thread publishes to
         nodes and the log, so this runs outside the lock."""
         pubs = self._node_pubs
+        links, links_all, zenoh_all = self.links, self.links_all, self.zenoh_all
         try:
             for dest, payload in plan:
                 if dest is None:
-                    self.pub.put(payload)
+                    if zenoh_all:
+                        self.pub.put(payload)
+                    for each in links_all:
+                        each.send(payload)
+                    continue
+                link = links.get(dest)
+                if link is not None:
+                    link.send(payload)
                     continue
                 pub = pubs.get(dest)
                 if pub is None:
@@ -938,6 +1053,9 @@ class _Bus:
                 "rejected": dict(s.rejected),
                 "rejected_total": sum(sum(c.rejected.values()) for c in self.counters.values()),
                 "refused_nodes": self.refused,
+                # nodes attached over a local link (hil.vcan.local), and links refused
+                "local_links": sum(1 for r in self.attached.values() if r.key in self.links),
+                "local_links_refused": self.local_links_refused,
                 "fault_rules": self.fault_rules,
                 "fault_rules_rejected": self.faults_rejected,
                 "failed_attempts": s.failed_attempts,

@@ -14,9 +14,10 @@ defaults to ``dev``; the node name defaults to a unique ``node-<pid>-<hex>``. ``
 prints the exact ``CAN_CONFIG`` to export.
 
 The bus connects as a zenoh client to the arbiter's router (:mod:`hil.vcan.arbiter`),
-declares a liveliness token and returns once the arbiter has attached it, so every frame
-sent after the constructor returns is on the wire's queue and every delivery from then on
-is received.
+opens a local link to it where it can (a Unix socket, :mod:`hil.vcan.local`; then its frames
+and deliveries travel there, the rest on zenoh), declares a liveliness token and returns
+once the arbiter has attached it, so every frame sent after the constructor returns is on
+the wire's queue and every delivery from then on is received.
 
 Semantics, as close to SocketCAN as the model allows:
 
@@ -73,6 +74,7 @@ import logging
 import os
 import secrets
 import select
+import socket
 import sys
 import threading
 import time
@@ -85,6 +87,7 @@ import zenoh
 
 from envsim.wire import NetworkRuleError, direct_callback, key, loopback_endpoint, zenoh_config
 from hil import VcanError, WireFormatError
+from hil.vcan import local
 from hil.vcan.bits import CAN_FD_LENGTHS
 from hil.vcan.confinement import (
     CAN_ERR_BUSOFF,
@@ -116,6 +119,7 @@ from hil.vcan.wire import (
     arbiter_token_wildcard,
     filters_from_python_can,
     iter_rx_records,
+    local_key,
     node_rx_key,
     node_token_key,
     pack_bundle,
@@ -133,6 +137,8 @@ log = logging.getLogger(__name__)
 
 ENV_ENDPOINT = "ANTS_HIL_ENDPOINT"
 ENV_RUN = "ANTS_HIL_RUN"
+ENV_TRANSPORT = "HIL_VCAN_TRANSPORT"
+TRANSPORTS = ("auto", "local", "zenoh")
 DEFAULT_RUN = "dev"
 _FD_LENGTHS = frozenset(CAN_FD_LENGTHS)
 _MAX_STD_ID = 0x7FF
@@ -216,6 +222,7 @@ class HilBus(can.BusABC):
         attach_timeout: float = 10.0,
         rx_queue_size: int = 1_000_000,
         lockstep_ticked: bool = False,
+        transport: str | None = None,
         **kwargs: Any,
     ) -> None:
         """Connect to the arbiter and attach as ``node`` on bus ``channel``.
@@ -237,6 +244,11 @@ class HilBus(can.BusABC):
         :param lockstep_ticked: this node also sends on its own, driven by the world's
             ticks (a device), and calls :meth:`lockstep_ready` after each tick; until then
             the lockstep arbiter holds the wire at the node's last promise.
+        :param transport: how frames travel (else ``$HIL_VCAN_TRANSPORT``, else ``auto``):
+            ``local``, over the arbiter's Unix socket (:mod:`hil.vcan.local`; the arbiter
+            must be on this host); ``zenoh``, over the zenoh session; ``auto``, local where
+            the arbiter offers it and it can be reached, else zenoh. ``self.transport``
+            says which one the bus uses.
         :raises VcanInitializationError: see the class docstring of that error.
         """
         if kwargs:
@@ -256,6 +268,12 @@ class HilBus(can.BusABC):
                     f"arbiter with `hil canbus {self.channel}`, which prints it"
                 )
             self.endpoint = str(endpoint)
+            self._want_transport = str(transport if transport is not None
+                                       else os.environ.get(ENV_TRANSPORT, "auto"))
+            if self._want_transport not in TRANSPORTS:
+                raise VcanInitializationError(
+                    f"HilBus: transport={self._want_transport!r} is not one of "
+                    f"{', '.join(TRANSPORTS)}")
             key(self.run, "can", self.channel, "tx", self.node)  # validates the names
             config = zenoh_config(connect=[self.endpoint], mode="client")
         except NetworkRuleError as exc:
@@ -308,6 +326,9 @@ class HilBus(can.BusABC):
         os.set_blocking(self._wfd, False)
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
+        self._sock: Any = None  # the local link's socket (transport "local")
+        self._reader: threading.Thread | None = None
+        self.transport = "zenoh"
         try:
             self._open(config, attach_timeout)
             if bitrate is not None and int(bitrate) != self.bitrate_bps:
@@ -351,21 +372,32 @@ class HilBus(can.BusABC):
                 f"{self.run!r}; {where}"
             )
         self._session_id = str(session.zid())
-        self._pub = session.declare_publisher(
-            tx_key(self.run, self.channel, self.node),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-            express=True,  # send at once, not batched with what follows: latency first
-        )
-        self._entities.append(self._pub)
-        # Batches are handled on zenoh's own receiving thread, as they arrive: a Python
-        # thread in between would cost every delivery one more thread wake-up (the slow
-        # part of a lockstep round trip). The handler only parses, queues and signals.
-        self._entities.append(session.declare_subscriber(
-            rx_key(self.run, self.channel) if self._route == ROUTE_ALL
-            else node_rx_key(self.run, self.channel, self.node, self._session_id),
-            direct_callback(self._on_sample),
-        ))
+        if self._want_transport != "zenoh":
+            self._sock = self._open_local(session, attach_timeout)
+        if self._sock is not None:
+            self.transport = "local"
+            self._put = self._sock.send
+            # One thread reads the socket and does what zenoh's would (_on_payload).
+            self._reader = threading.Thread(target=self._read_local, daemon=True,
+                                            name=f"hilbus-{self.channel}-{self.node}")
+            self._reader.start()
+        else:
+            self._pub = session.declare_publisher(
+                tx_key(self.run, self.channel, self.node),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+                express=True,  # send at once, not batched with what follows: latency first
+            )
+            self._entities.append(self._pub)
+            self._put = self._pub.put
+            # Batches are handled on zenoh's own receiving thread, as they arrive: a Python
+            # thread in between would cost every delivery one more thread wake-up (the slow
+            # part of a lockstep round trip). The handler only parses, queues and signals.
+            self._entities.append(session.declare_subscriber(
+                rx_key(self.run, self.channel) if self._route == ROUTE_ALL
+                else node_rx_key(self.run, self.channel, self.node, self._session_id),
+                direct_callback(self._on_sample),
+            ))
         self._entities.append(session.liveliness().declare_subscriber(
             arbiter_token_key(self.run, self.channel),
             direct_callback(self._on_arbiter_token),
@@ -391,7 +423,43 @@ class HilBus(can.BusABC):
             # first lockstep_ready), "never" for a node that only answers frames.
             with self._rx_lock:
                 self._idle_sent = (self._seen_seq, self._promise)
-                self._pub.put(Idle(*self._idle_sent).pack())
+                self._put(Idle(*self._idle_sent).pack())
+
+    def _open_local(self, session: zenoh.Session, timeout: float) -> Any:
+        """The local link's socket, or None where there is none to reach (transport
+        ``auto``; ``local`` raises instead)."""
+        address = None
+        for reply in session.get(local_key(self.run, self.channel), timeout=timeout):
+            if reply.ok is not None:
+                address = reply.ok.payload.to_bytes().decode(errors="replace")
+        why = "the arbiter offers none (it runs with local links off)"
+        if address is not None:
+            hello = local.pack_hello(self.run, self.channel, self.node, self._session_id,
+                                     self._route)
+            try:
+                return local.connect(address, hello, timeout)
+            except (OSError, ValueError) as exc:
+                why = f"{address} cannot be reached from here ({exc})"
+        if self._want_transport == "local":
+            raise VcanInitializationError(
+                f"HilBus: no local link to the arbiter of {self.channel}: {why}; use "
+                "transport='zenoh' (or 'auto') for an arbiter on another host")
+        log.debug("%s: frames go over zenoh: %s", self.channel, why)
+        return None
+
+    def _read_local(self) -> None:
+        """The local link's reader: every message from the arbiter, in order."""
+        sock = self._sock
+        while True:
+            try:
+                payload = sock.recv(local.LOCAL_MAX_MESSAGE)
+            except OSError:
+                payload = b""
+            if not payload:
+                if not self._closed:
+                    self._arbiter_gone()
+                return
+            self._on_payload(payload)
 
     def _subscribe(self, filters: Any, want_time: bool = False) -> None:
         """Own route: tell the arbiter what this node takes (only when it changes)."""
@@ -403,8 +471,8 @@ class HilBus(can.BusABC):
         if sub == prev:
             return
         self._subscribed = sub
-        with contextlib.suppress(zenoh.ZError):
-            self._pub.put(sub.pack())
+        with contextlib.suppress(zenoh.ZError, OSError):
+            self._put(sub.pack())
 
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
         # python-can's hook for set_filters (and the constructor's can_filters): the arbiter
@@ -434,7 +502,10 @@ class HilBus(can.BusABC):
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Turn an rx batch into Messages, or follow a bus event (on zenoh's thread)."""
-        payload = sample.payload.to_bytes()
+        self._on_payload(sample.payload.to_bytes())
+
+    def _on_payload(self, payload: bytes) -> None:
+        """A message from the arbiter (zenoh's thread, or the local link's reader)."""
         try:
             kind = payload[0] if payload else 0
             if kind == KIND_RX:
@@ -545,8 +616,8 @@ class HilBus(can.BusABC):
         held, self._held = self._held, []
         if not held or self._closed:
             return
-        with contextlib.suppress(zenoh.ZError):
-            self._pub.put(held[0] if len(held) == 1 else pack_bundle(held))
+        with contextlib.suppress(zenoh.ZError, OSError):
+            self._put(held[0] if len(held) == 1 else pack_bundle(held))
 
     def lockstep_ready(self, until_ns: int) -> None:
         """Promise the lockstep arbiter: unprompted, this node sends nothing that enters
@@ -620,9 +691,16 @@ class HilBus(can.BusABC):
                     self._time_cond.notify_all()
 
     def _on_arbiter_token(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.DELETE or not self._arbiter_alive or self._closed:
-            return  # (closing our own session withdraws every token we knew of)
-        self._arbiter_alive = False
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        self._arbiter_gone()
+
+    def _arbiter_gone(self) -> None:
+        """The arbiter's token went, or its local link closed: the bus is off."""
+        with self._rx_lock:
+            if not self._arbiter_alive or self._closed:
+                return  # (closing our own session withdraws every token we knew of)
+            self._arbiter_alive = False
         self._state = can.BusState.ERROR
         log.warning("%s: the arbiter at %s is gone", self.channel, self.endpoint)
         self._enqueue([(can.Message(
@@ -702,16 +780,17 @@ class HilBus(can.BusABC):
             elif self._origin_ns:
                 # Stamped with the bus time of this call: on an idle bus the frame starts
                 # now, however long it takes to reach the arbiter.
-                self._pub.put(pack_tx_at(time.monotonic_ns() - self._origin_ns,
-                                         msg.arbitration_id, flags, msg.dlc, data))
+                self._put(pack_tx_at(time.monotonic_ns() - self._origin_ns,
+                                     msg.arbitration_id, flags, msg.dlc, data))
             else:
-                self._pub.put(pack_tx_frame(msg.arbitration_id, flags, msg.dlc, data))
-        except zenoh.ZError as exc:
+                self._put(pack_tx_frame(msg.arbitration_id, flags, msg.dlc, data))
+        except (zenoh.ZError, OSError) as exc:
             raise VcanOperationError(f"send on {self.channel} failed: {exc}") from None
 
     def send_raw(self, payload: bytes) -> None:
-        """Publish an arbitrary payload on this node's tx key (for robustness tests)."""
-        self._pub.put(payload)
+        """Send an arbitrary payload to the arbiter, as a message of this node (for
+        robustness tests)."""
+        self._put(payload)
 
     # -- state and tools --------------------------------------------------------------------
 
@@ -822,6 +901,14 @@ class HilBus(can.BusABC):
                 os.write(self._wfd, b"\x01")  # wake any recv() blocked in select
             with self._time_cond:
                 self._time_cond.notify_all()  # and any wait for bus time
+        if self._sock is not None:
+            # The link first: it closes after everything sent on it, and the arbiter
+            # detaches us there (the token, withdrawn below, could overtake our frames).
+            with contextlib.suppress(OSError):
+                self._sock.shutdown(socket.SHUT_RDWR)
+            if self._reader is not None and self._reader is not threading.current_thread():
+                self._reader.join(timeout=5)
+            self._sock.close()
         for ent in reversed(self._entities):  # token first: the arbiter detaches us
             with contextlib.suppress(zenoh.ZError):
                 ent.undeclare()

@@ -17,6 +17,12 @@ Key space of one bus ``<ch>`` in run ``<run>`` (all built with :func:`envsim.wir
     ants/<run>/can/<ch>/stats              JSON counters, published every second and
                                            answered on query
     ants/<run>/can/<ch>/fault              JSON FaultRule to install (fault injection)
+    ants/<run>/can/<ch>/local              answered on query: the address of the bus's
+                                           local link (see below)
+
+Local links: a node on the arbiter's host sends what it would put on its ``tx`` key, and
+receives what would come on its ``rx`` stream (either route), over one Unix socket to the
+arbiter instead (:mod:`hil.vcan.local`); the messages are the same, one per datagram.
 
 Every binary message starts with ``u8 kind, u8 schema_version``; integers are
 little-endian; times are integer nanoseconds of bus time (see :mod:`hil.vcan.arbiter`).
@@ -118,6 +124,7 @@ __all__ = [
     "frame_flags",
     "iter_bundle",
     "iter_rx_records",
+    "local_key",
     "log_key",
     "node_rx_key",
     "node_token_key",
@@ -251,6 +258,12 @@ def stats_key(run: str, channel: str) -> str:
 def fault_key(run: str, channel: str) -> str:
     """Key the arbiter takes fault rules on (see :func:`pack_fault_rule`)."""
     return key(run, "can", channel, "fault")
+
+
+def local_key(run: str, channel: str) -> str:
+    """Key of the queryable that gives the address of the bus's local link (the arbiter's
+    Unix socket for nodes on its host, see :mod:`hil.vcan.local`)."""
+    return key(run, "can", channel, "local")
 
 
 def pause_key(run: str, channel: str) -> str:
