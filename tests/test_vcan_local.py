@@ -128,7 +128,7 @@ def test_the_arbiters_sends_never_block_on_a_node_that_does_not_read() -> None:
 
     listener = local.LocalListener(
         local.local_address("t", "sail0"), on_hello, got.extend, lambda _: gone.set(),
-        lambda: None, name="test-local")
+        lambda: None)
     listener.start()
     try:
         node = local.connect(listener.address, local.pack_hello("t", "sail0", "n", "s", "all"),

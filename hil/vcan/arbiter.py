@@ -94,7 +94,7 @@ from envsim.wire import (
 from envsim.wire import WireFormatError as EnvsimWireFormatError
 from hil import ConfigError, WireFormatError
 from hil.vcan import bits
-from hil.vcan.local import ArbiterLink, LocalListener, local_address
+from hil.vcan.local import ArbiterLink, LinkHub, LocalListener, local_address
 from hil.vcan.wire import (
     KIND_BARRIER,
     KIND_BUNDLE,
@@ -137,6 +137,7 @@ __all__ = ["Arbiter", "ArbiterConfig", "main"]
 log = logging.getLogger(__name__)
 
 TX_QUEUE_SAMPLES = 8192  # zenoh-side buffer of tx samples; full → back-pressure, not loss
+CLOCK_QUEUE_SAMPLES = 1024  # world ticks waiting for the arbiter's clock thread
 TX_DRAIN_MAX = 256  # tx samples handled per lock acquisition
 RECENT_LOAD_SECONDS = 60  # load_per_second entries in the stats
 RECENT_FAULTS = 200  # fault_log entries in the stats
@@ -434,7 +435,7 @@ class _Bus:
         if self.arbiter.config.local_links:
             self.listener = LocalListener(
                 local_address(self.run, self.channel), self._on_hello, self._on_local,
-                self._on_link_gone, self._on_bad_link, name=f"arbiter-{self.channel}-local")
+                self._on_link_gone, self._on_bad_link, hub=self.arbiter.hub)
             self._entities.insert(0, session.declare_queryable(
                 local_key(self.run, self.channel), direct_callback(self._on_local_query)))
         # Last: a node that sees this token finds everything above in place.
@@ -455,8 +456,6 @@ class _Bus:
         loops = [(self._schedule_loop, "sched")]
         if self.clock.mode is Mode.REALTIME:
             loops.insert(0, (self._tx_loop, "tx"))
-        if self.listener is not None:
-            self.listener.start()
         for target, name in loops:
             t = threading.Thread(target=target, name=f"arbiter-{self.channel}-{name}",
                                  daemon=True)
@@ -1096,6 +1095,7 @@ class Arbiter:
         self.config = config
         self.clock = _Clock(Mode.REALTIME if config.mode == "realtime" else Mode.LOCKSTEP)
         self.stopping = threading.Event()
+        self.hub = LinkHub()  # every bus's local links, one thread
         self.buses = {ch: _Bus(self, ch) for ch in config.channels}
         self.endpoint = ""
         self._clock_sub: Any = None
@@ -1111,10 +1111,14 @@ class Arbiter:
             _tighten_timer_slack()
         self.session = self._open_router()
         if self.config.mode == "lockstep":
+            # Not on the router's thread: zenoh forwards the world's messages after it, and
+            # a Python round there (waiting for the GIL) would hold up the tick and the
+            # sensor images on their way to the devices. Our own thread takes it instead.
             self._clock_sub = self.session.declare_subscriber(
-                clock_key(self.config.run),
-                direct_callback(self._on_clock),
-            )
+                clock_key(self.config.run), zenoh.handlers.FifoChannel(CLOCK_QUEUE_SAMPLES))
+            self._clock_thread = threading.Thread(
+                target=self._clock_loop, name="arbiter-clock", daemon=True)
+            self._clock_thread.start()
         for bus in self.buses.values():
             bus.declare(self.session)
         for rule in self.config.faults:
@@ -1123,6 +1127,8 @@ class Arbiter:
             self.buses[channel].fault_rules += 1
         for bus in self.buses.values():
             bus.start()
+        if self.config.local_links:
+            self.hub.start()
         return self.endpoint
 
     def _open_router(self) -> zenoh.Session:
@@ -1143,6 +1149,15 @@ class Arbiter:
             f"of 127.0.0.1 ({last}); pick another with --port or leave it out"
         )
 
+    def _clock_loop(self) -> None:
+        handler = self._clock_sub.handler
+        while True:
+            try:
+                sample = handler.recv()
+            except zenoh.ZError:
+                return  # undeclared: shutting down
+            self._on_clock(sample)
+
     def _on_clock(self, sample: zenoh.Sample) -> None:
         try:
             tick = ClockTick.unpack(sample.payload.to_bytes())
@@ -1151,8 +1166,14 @@ class Arbiter:
                 self.clock.ticks_rejected += 1
             return
         if self.clock.on_tick(tick.sim_time_ns):
-            for bus in self.buses.values():
-                bus._kick()
+            if self.config.local_links:
+                self.hub.call_soon(self._kick_all)  # where the links' rounds run
+            else:
+                self._kick_all()
+
+    def _kick_all(self) -> None:
+        for bus in self.buses.values():
+            bus._kick()
 
     def ready_line(self) -> str:
         """The machine-readable line printed once the arbiter serves its buses."""
@@ -1169,6 +1190,7 @@ class Arbiter:
         if self.stopping.is_set():
             return
         self.stopping.set()
+        self.hub.close()  # the local links first: no round runs on their thread from now
         for bus in self.buses.values():
             bus.close()
         if self._clock_sub is not None:

@@ -44,7 +44,8 @@ from collections.abc import Callable
 from hil import WireFormatError
 from hil.vcan.wire import ROUTES
 
-__all__ = ["LOCAL_MAX_MESSAGE", "ArbiterLink", "LocalListener", "connect", "local_address"]
+__all__ = ["LOCAL_MAX_MESSAGE", "ArbiterLink", "LinkHub", "LocalListener", "connect",
+           "local_address"]
 
 log = logging.getLogger(__name__)
 
@@ -142,116 +143,165 @@ class ArbiterLink:
             self.sock.close()
 
 
-class LocalListener:
-    """One bus's listening socket and the thread that serves its links.
+class LinkHub:
+    """One thread that serves the local links of every bus of an arbiter process.
 
-    ``on_hello(link, hello)`` returns None to accept (the link is then the node's), or the
-    reason to refuse; ``on_messages(items)`` gets each batch of ``(node, payload)`` read
-    in one pass; ``on_gone(link)`` is told when an accepted link closes; ``on_malformed()``
-    counts a link that did not open with a valid HELLO.
+    One thread, not one per bus: the buses share the process's GIL anyway, and threads
+    that pass it to each other at every message cost a context switch each time. Each
+    pass reads every link that has something, then hands each bus its messages at once.
     """
 
-    def __init__(self, address: str, on_hello: Callable[[ArbiterLink, dict[str, str]], str | None],
-                 on_messages: Callable[[list[tuple[str, bytes]]], None],
-                 on_gone: Callable[[ArbiterLink], None],
-                 on_malformed: Callable[[], None], name: str) -> None:
-        self.address = address
-        self._on_hello = on_hello
-        self._on_messages = on_messages
-        self._on_gone = on_gone
-        self._on_malformed = on_malformed
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        self._sock.bind(_sockaddr(address))
-        self._sock.listen(64)
-        self._sock.setblocking(False)
+    def __init__(self, name: str = "arbiter-local") -> None:
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         self._sel = selectors.DefaultSelector()
-        self._sel.register(self._sock, selectors.EVENT_READ, None)
         self._sel.register(self._wake_r, selectors.EVENT_READ, None)
-        self._links: set[ArbiterLink] = set()
+        self._listeners: list[LocalListener] = []
+        self._calls: deque[Callable[[], None]] = deque()
         self._stop = False
+        self._started = False
         self._thread = threading.Thread(target=self._serve, name=name, daemon=True)
 
+    def add(self, listener: LocalListener) -> None:
+        """Serve ``listener`` (before :meth:`start`)."""
+        self._listeners.append(listener)
+        self._sel.register(listener.sock, selectors.EVENT_READ, listener)
+
     def start(self) -> None:
-        self._thread.start()
+        if not self._started:
+            self._started = True
+            self._thread.start()
 
     def wake(self) -> None:
-        with contextlib.suppress(BlockingIOError):
+        with contextlib.suppress(BlockingIOError, OSError):
             os.write(self._wake_w, b"\x01")
 
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` on the hub's thread, in order with the links' messages (another
+        thread's work that would otherwise contend with it for the GIL)."""
+        self._calls.append(fn)
+        self.wake()
+
     def close(self) -> None:
+        """Stop the thread and close every listener and link (idempotent)."""
+        if self._stop:
+            return
         self._stop = True
         self.wake()
         if self._thread.is_alive():
             self._thread.join(timeout=5)
-        for link in list(self._links):
-            link.close()
-        self._links.clear()
+        for listener in self._listeners:
+            listener.close()
         with contextlib.suppress(OSError):
             self._sel.close()
-        with contextlib.suppress(OSError):
-            self._sock.close()
         for fd in (self._wake_r, self._wake_w):
             with contextlib.suppress(OSError):
                 os.close(fd)
 
     def _serve(self) -> None:
         while not self._stop:
-            items: list[tuple[str, bytes]] = []
-            closed: list[ArbiterLink] = []
+            items: dict[LocalListener, list[tuple[str, bytes]]] = {}
+            closed: list[tuple[LocalListener, ArbiterLink]] = []
             for sk, mask in self._sel.select():
-                obj = sk.fileobj
-                if obj is self._sock:
-                    self._accept()
-                elif obj == self._wake_r:
+                data = sk.data
+                if data is None:  # the wake pipe: a call, or a backlog to wait on
                     with contextlib.suppress(BlockingIOError):
                         os.read(self._wake_r, 4096)
                     self._watch_backlogs()
+                    while self._calls:
+                        self._calls.popleft()()
+                elif isinstance(data, LocalListener):
+                    self._accept(data)
                 else:
-                    link: ArbiterLink = sk.data
+                    listener, link = data
                     if mask & selectors.EVENT_WRITE and link.flush():
-                        self._modify(link, selectors.EVENT_READ)
-                    if mask & selectors.EVENT_READ and not self._read(link, items):
-                        closed.append(link)
-            if items and not self._stop:
-                self._on_messages(items)
-            for link in closed:  # after what they sent before closing
-                self._drop(link)
+                        self._modify(listener, link, selectors.EVENT_READ)
+                    if mask & selectors.EVENT_READ and not listener.read(
+                            link, items.setdefault(listener, [])):
+                        closed.append((listener, link))
+            if self._stop:
+                return
+            for listener, got in items.items():
+                if got:
+                    listener.on_messages(got)
+            for listener, link in closed:  # after what they sent before closing
+                with contextlib.suppress(KeyError, ValueError, OSError):
+                    self._sel.unregister(link.sock)
+                listener.drop(link)
 
-    def _modify(self, link: ArbiterLink, events: int) -> None:
+    def _modify(self, listener: LocalListener, link: ArbiterLink, events: int) -> None:
         with contextlib.suppress(KeyError, ValueError, OSError):
-            self._sel.modify(link.sock, events, link)
+            self._sel.modify(link.sock, events, (listener, link))
 
     def _watch_backlogs(self) -> None:
-        for link in self._links:
-            if link.backlog and not link.closed:
-                self._modify(link, selectors.EVENT_READ | selectors.EVENT_WRITE)
+        for listener in self._listeners:
+            for link in listener.links:
+                if link.backlog and not link.closed:
+                    self._modify(listener, link, selectors.EVENT_READ | selectors.EVENT_WRITE)
 
-    def _accept(self) -> None:
+    def _accept(self, listener: LocalListener) -> None:
         while True:
             try:
-                sock, _ = self._sock.accept()
-            except BlockingIOError:
-                return
-            except OSError:
+                sock, _ = listener.sock.accept()
+            except OSError:  # BlockingIOError: none left
                 return
             sock.setblocking(False)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, LOCAL_MAX_MESSAGE)
             link = ArbiterLink(sock, self.wake)
-            self._links.add(link)
-            self._sel.register(sock, selectors.EVENT_READ, link)
+            listener.links.add(link)
+            self._sel.register(sock, selectors.EVENT_READ, (listener, link))
 
-    def _drop(self, link: ArbiterLink) -> None:
-        with contextlib.suppress(KeyError, ValueError, OSError):
-            self._sel.unregister(link.sock)
-        self._links.discard(link)
+
+class LocalListener:
+    """One bus's listening socket and its links, served by a :class:`LinkHub`.
+
+    ``on_hello(link, hello)`` returns None to accept (the link is then the node's), or the
+    reason to refuse; ``on_messages(items)`` gets each batch of ``(node, payload)`` read
+    in one pass; ``on_gone(link)`` is told when an accepted link closes; ``on_malformed()``
+    counts a link that did not open with a valid HELLO. Without a hub it makes its own
+    (one thread for this bus).
+    """
+
+    def __init__(self, address: str, on_hello: Callable[[ArbiterLink, dict[str, str]], str | None],
+                 on_messages: Callable[[list[tuple[str, bytes]]], None],
+                 on_gone: Callable[[ArbiterLink], None],
+                 on_malformed: Callable[[], None], hub: LinkHub | None = None) -> None:
+        self.address = address
+        self._on_hello = on_hello
+        self.on_messages = on_messages
+        self._on_gone = on_gone
+        self._on_malformed = on_malformed
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self.sock.bind(_sockaddr(address))
+        self.sock.listen(64)
+        self.sock.setblocking(False)
+        self.links: set[ArbiterLink] = set()
+        self._own_hub = hub is None
+        self.hub = hub if hub is not None else LinkHub()
+        self.hub.add(self)
+
+    def start(self) -> None:
+        self.hub.start()
+
+    def close(self) -> None:
+        if self._own_hub:
+            self._own_hub = False
+            self.hub.close()  # closes us too
+            return
+        for link in list(self.links):
+            link.close()
+        self.links.clear()
+        with contextlib.suppress(OSError):
+            self.sock.close()
+
+    def drop(self, link: ArbiterLink) -> None:
+        self.links.discard(link)
         link.close()
         if link.hello is not None:
             self._on_gone(link)
 
-    def _read(self, link: ArbiterLink, items: list[tuple[str, bytes]]) -> bool:
+    def read(self, link: ArbiterLink, items: list[tuple[str, bytes]]) -> bool:
         """Read what the link holds into ``items``; False once it has closed (or is
         refused): drop it after handling ``items``."""
         while True:
