@@ -148,3 +148,30 @@ def test_the_arbiters_sends_never_block_on_a_node_that_does_not_read() -> None:
         assert got == [("n", b"hi")]
     finally:
         listener.close()
+
+
+@pytest.mark.system
+def test_a_lockstep_node_on_its_link_wakes_select_on_fileno_and_recv_reads_the_link(
+    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., can.BusABC]
+) -> None:
+    # No reader thread: fileno() is readable while the link holds news, and recv(0) reads
+    # it, as a device's main loop does (select on the bus, then take what is queued).
+    import select
+
+    from envsim.wire import ClockTick, clock_key
+
+    arb = arbiter_factory(["sail0"], mode="lockstep", extra=["--frame-ms", "1"])
+    sender, receiver = bus_on(arb, node="s"), bus_on(arb, node="r")
+    assert receiver.transport == "local"
+    for i in range(5):
+        sender.send(can.Message(arbitration_id=0x100 + i, data=b"x", is_extended_id=False))
+    assert sender.query_stats()["frames_submitted"] == 5  # type: ignore[attr-defined]
+    arb.session().put(clock_key(arb.run), ClockTick(0).pack())
+    got: list[int] = []
+    while len(got) < 5:
+        ready, _, _ = select.select([receiver.fileno()], [], [], GUARD_S)
+        assert ready, f"select woke with {len(got)} of 5 frames"
+        while (m := receiver.recv(timeout=0)) is not None:
+            got.append(m.arbitration_id)
+    assert got == [0x100 + i for i in range(5)]
+    assert receiver.wait_bus_time(1_000_000, timeout=GUARD_S)  # type: ignore[attr-defined]

@@ -238,12 +238,18 @@ def send_numbered(bus: Any, n: int) -> None:
         bus.send(can.Message(arbitration_id=0x100, data=bytes([i] * 8), is_extended_id=False))
 
 
+# Lockstep nodes on a local link read it from the threads that wait (no reader thread);
+# on zenoh, zenoh's thread hands them the deliveries: both ways must behave the same.
+TRANSPORTS = pytest.mark.parametrize("transport", ["local", "zenoh"])
+
+
+@TRANSPORTS
 def test_lockstep_delivers_only_as_sim_time_advances(
-    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any]
+    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any], transport: str
 ) -> None:
     # A world frame of 1 ms: after the tick at t the wire may run to t + 1 ms.
     arb = arbiter_factory(["sail0"], mode="lockstep", extra=["--frame-ms", "1"])
-    sender, receiver = bus_on(arb), bus_on(arb)
+    sender, receiver = bus_on(arb, transport=transport), bus_on(arb, transport=transport)
     n = 50
     send_numbered(sender, n)
     stats = sender.query_stats()
@@ -273,13 +279,14 @@ def test_lockstep_delivers_only_as_sim_time_advances(
     assert all(a.timestamp < b.timestamp for a, b in itertools.pairwise(got))
 
 
+@TRANSPORTS
 def test_a_node_catching_up_wakes_for_frames_and_for_bus_time_not_by_polling(
-    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any]
+    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any], transport: str
 ) -> None:
     # How a device catches up to a frame's end: wait for frames or the time, take what is
     # queued, again. Every wake-up must bring frames or the time (no timeout: no polling).
     arb = arbiter_factory(["sail0"], mode="lockstep", extra=["--frame-ms", "1"])
-    sender, receiver = bus_on(arb), bus_on(arb)
+    sender, receiver = bus_on(arb, transport=transport), bus_on(arb, transport=transport)
     n = 20
     send_numbered(sender, n)
     assert sender.query_stats()["frames_submitted"] == n

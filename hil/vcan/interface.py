@@ -156,6 +156,9 @@ _SWITCH_INTERVAL_S = float(os.environ.get("HIL_SWITCH_US", "100")) / 1e6
 # Realtime: a frame is held at most this long for its end of frame (a CAN FD frame of
 # 64 bytes at 10 kbit/s lasts about 60 ms).
 HOLD_LIMIT_NS = 200_000_000
+# Pull mode (lockstep, local link): a waiting thread that finds another one reading the
+# link re-checks this often (that reader wakes it at once for frames and bus time).
+PULL_RETRY_S = 0.002
 
 
 @atexit.register
@@ -328,6 +331,10 @@ class HilBus(can.BusABC):
         self._entities: list[Any] = []
         self._sock: Any = None  # the local link's socket (transport "local")
         self._reader: threading.Thread | None = None
+        self._pull = False  # lockstep local link: waiting threads read it (_start_local)
+        self._pump_lock = threading.Lock()
+        self._link_closed = False
+        self._epoll: Any = None
         self.transport = "zenoh"
         try:
             self._open(config, attach_timeout)
@@ -377,10 +384,6 @@ class HilBus(can.BusABC):
         if self._sock is not None:
             self.transport = "local"
             self._put = self._sock.send
-            # One thread reads the socket and does what zenoh's would (_on_payload).
-            self._reader = threading.Thread(target=self._read_local, daemon=True,
-                                            name=f"hilbus-{self.channel}-{self.node}")
-            self._reader.start()
         else:
             self._pub = session.declare_publisher(
                 tx_key(self.run, self.channel, self.node),
@@ -406,7 +409,14 @@ class HilBus(can.BusABC):
         self._entities.append(session.liveliness().declare_token(
             node_token_key(self.run, self.channel, self.node, self._session_id, self._route)
         ))
-        if not self._attached.wait(attach_timeout):
+        if self._sock is not None:
+            # Read the link here until attached: ATTACHED says the bus's mode.
+            give_up = time.monotonic() + attach_timeout
+            while not self._attached.is_set() and (left := give_up - time.monotonic()) > 0:
+                self._pump(left)
+            if self._attached.is_set() and not self._refused:
+                self._start_local()
+        if not self._attached.wait(attach_timeout if self._sock is None else 0):
             raise VcanInitializationError(
                 f"the arbiter of {self.channel} did not attach node {self.node!r} within "
                 f"{attach_timeout} s"
@@ -446,6 +456,71 @@ class HilBus(can.BusABC):
                 "transport='zenoh' (or 'auto') for an arbiter on another host")
         log.debug("%s: frames go over zenoh: %s", self.channel, why)
         return None
+
+    def _start_local(self) -> None:
+        """Lockstep: the threads that wait on the bus read the link themselves (a thread
+        between the socket and the app would cost every delivery one more wake-up, and
+        lockstep is made of such round trips); ``fileno()`` is then an epoll set of the
+        queue's pipe and the socket. Realtime: a reader thread holds each frame until its
+        end of frame, whatever the app does."""
+        if self.mode is Mode.LOCKSTEP:
+            self._pull = True
+            ep = select.epoll()
+            ep.register(self._rfd, select.EPOLLIN)
+            ep.register(self._sock.fileno(), select.EPOLLIN)
+            self._epoll = ep
+            return
+        self._reader = threading.Thread(target=self._read_local, daemon=True,
+                                        name=f"hilbus-{self.channel}-{self.node}")
+        self._reader.start()
+
+    def _pump(self, timeout: float | None) -> bool:
+        """Read and handle what the link holds, waiting up to ``timeout`` s for the first
+        message; False if another thread is reading it (wait for what it finds instead)."""
+        if not self._pump_lock.acquire(blocking=False):
+            return False
+        try:
+            sock = self._sock
+            if self._link_closed or self._closed:
+                return True
+            try:
+                ready, _, _ = select.select([sock], [], [], timeout)
+            except (OSError, ValueError):
+                return True
+            if not ready:
+                return True
+            while True:
+                try:
+                    payload = sock.recv(local.LOCAL_MAX_MESSAGE, socket.MSG_DONTWAIT)
+                except BlockingIOError:
+                    return True
+                except OSError:
+                    payload = b""
+                if not payload:
+                    self._link_closed = True
+                    if not self._closed:
+                        self._arbiter_gone()
+                    return True
+                self._on_payload(payload)
+        finally:
+            self._pump_lock.release()
+
+    def _wait_pulling(self, done: Any, timeout: float | None) -> bool:
+        """Pull mode: read the link until ``done()`` or ``timeout``; ``done()``'s last
+        value. A thread that finds the link taken waits briefly for the reader's news."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not (ok := done()):
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                break
+            if self._closed or self._link_closed:
+                with self._time_cond:
+                    self._time_cond.wait(PULL_RETRY_S if left is None else min(left, PULL_RETRY_S))
+                continue
+            if not self._pump(left):
+                with self._time_cond:
+                    self._time_cond.wait(PULL_RETRY_S if left is None else min(left, PULL_RETRY_S))
+        return bool(ok)
 
     def _read_local(self) -> None:
         """The local link's reader: every message from the arbiter, in order."""
@@ -710,6 +785,7 @@ class HilBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
+        polled = False
         while True:
             with self._rx_lock:
                 q = self._rx_queue
@@ -728,7 +804,17 @@ class HilBus(can.BusABC):
             if self._closed:
                 raise VcanOperationError(f"bus {self.channel} (node {self.node}) is shut down")
             wait = None if deadline is None else deadline - time.monotonic()
-            if wait is not None and wait <= 0:
+            if self._pull and not self._link_closed:
+                if wait is not None and wait <= 0:
+                    if polled:
+                        return None, False
+                    polled = True  # timeout 0 still reads what the link holds
+                    self._pump(0)
+                    continue
+                if self._pump(wait):
+                    continue
+                wait = PULL_RETRY_S if wait is None else min(wait, PULL_RETRY_S)
+            elif wait is not None and wait <= 0:
                 return None, False
             try:
                 select.select([self._rfd], [], [], wait)
@@ -738,8 +824,10 @@ class HilBus(can.BusABC):
                 ) from None
 
     def fileno(self) -> int:
-        """A file descriptor that is readable exactly while received frames are queued."""
-        return self._rfd
+        """A file descriptor that is readable while received frames are queued (lockstep
+        on a local link: also while the link has news, which ``recv`` reads; it may then
+        return None with ``timeout=0``)."""
+        return self._epoll.fileno() if self._epoll is not None else self._rfd
 
     # -- sending ----------------------------------------------------------------------------
 
@@ -825,7 +913,9 @@ class HilBus(can.BusABC):
             with self._rx_lock:
                 self._held.append(Barrier(token).pack())  # behind everything sent before
                 self._flush_locked()
-            if not done.wait(timeout):
+            if self._pull:
+                self._wait_pulling(done.is_set, timeout)
+            if not done.wait(0 if self._pull else timeout):
                 raise VcanOperationError(
                     f"the arbiter of {self.channel} did not confirm a barrier in {timeout} s")
         finally:
@@ -858,6 +948,8 @@ class HilBus(can.BusABC):
         When it returns True, every delivery up to ``t_ns`` is already queued for ``recv``.
         """
         self._want_time_events()
+        if self._pull:
+            return self._wait_pulling(lambda: self._time_event_ns >= t_ns, timeout)
         with self._time_cond:
             return self._time_cond.wait_for(lambda: self._time_event_ns >= t_ns, timeout)
 
@@ -875,6 +967,10 @@ class HilBus(can.BusABC):
                 self._app_waiting = True
                 self._report_idle_locked()
         q = self._rx_queue
+        if self._pull:
+            self._wait_pulling(lambda: self._time_event_ns >= t_ns or bool(q) or self._closed,
+                               timeout)
+            return self._time_event_ns >= t_ns
         with self._time_cond:
             self._rx_waiters += 1
             try:
@@ -908,7 +1004,10 @@ class HilBus(can.BusABC):
                 self._sock.shutdown(socket.SHUT_RDWR)
             if self._reader is not None and self._reader is not threading.current_thread():
                 self._reader.join(timeout=5)
-            self._sock.close()
+            with self._pump_lock:  # no thread reads it any more (closed: none starts)
+                self._sock.close()
+            if self._epoll is not None:
+                self._epoll.close()
         for ent in reversed(self._entities):  # token first: the arbiter detaches us
             with contextlib.suppress(zenoh.ZError):
                 ent.undeclare()
