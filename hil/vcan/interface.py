@@ -51,7 +51,10 @@ Semantics, as close to SocketCAN as the model allows:
   frames always pass, as SocketCAN's error mask would let them.
 * ``fileno()`` is the read end of a pipe that holds a byte exactly while received frames
   are queued, so ``select``, ``can.Notifier`` with an asyncio loop and ``loop.add_reader``
-  all work.
+  all work. Lockstep on a local link, no thread reads the link for the app: the threads
+  that wait on the bus (``recv``, ``wait_bus_time``…) read it, and ``fileno()`` is an
+  epoll set of that pipe and the link, readable also while the link holds news that
+  ``recv`` then reads (so ``recv(timeout=0)`` after a wake-up may return None).
 * Error states: the wire's fault confinement reaches this node as SocketCAN error frames
   (``is_error_frame``; ``CAN_ERR_*`` bits in the id, counters in data[6:8]); ``state``
   follows them (``ACTIVE``, ``PASSIVE``, ``ERROR`` for bus-off). If the arbiter goes away,
