@@ -21,9 +21,11 @@ Measures the virtual CAN bus with real processes on this machine:
 The whole bench in lockstep, every process real, for each sail count: simulated seconds
 per wall second, CPU per frame by process kind, the wall time the arbiters waited for
 answers and, with the ``basic`` devices (sun sensor, actuator, clock), the same frames in
-one process without zenoh. Beside them, the floor that messaging sets: a zenoh round trip
-between a router process (as the arbiter's) and a client process that answers at once,
-times the lockstep rounds a frame takes. ``all`` puts every device on every sail (LED
+one process without zenoh. Beside them, the floor that messaging sets: a round trip on a
+local link (the arbiter's Unix socket to a node on its host, :mod:`hil.vcan.local`) to a
+process that answers at once, times the lockstep rounds a frame takes; and a zenoh round
+trip between a router process (as the arbiter's) and a client, what the world's ticks and
+images cost. ``all`` puts every device on every sail (LED
 array, stereo rig and shutter bank too, used as the sensor scenarios use them).
 
 Numbers depend on the machine and on whatever else runs on it; the load average is
@@ -212,6 +214,68 @@ def _echo_main(args: argparse.Namespace) -> int:
     sub.undeclare()
     session.close()
     return 0
+
+
+def _echo_local_main(args: argparse.Namespace) -> int:
+    """A node on a local link that answers every ping at once from the thread that waits
+    on the link, as a lockstep node does (the loop benchmark's round-trip reference)."""
+    from hil.vcan import local
+
+    sock = local.connect(args.address, local.pack_hello(args.run, "bench", "echo", "-",
+                                                        "all"), _GUARD_S)
+    print("READY", flush=True)
+    while payload := sock.recv(local.LOCAL_MAX_MESSAGE):
+        sock.send(payload)
+    return 0
+
+
+def local_round_trip_us(n: int = 2000) -> dict[str, float]:
+    """Round trips on a local link (:mod:`hil.vcan.local`) between this process, serving it
+    from a link hub's thread as the arbiter does, and a node process that answers at once:
+    a lockstep round with no work in it. µs, p50/p99."""
+    from envsim.wire import new_run_id
+    from hil.vcan import local
+
+    run = new_run_id()
+    rtt_ns = np.zeros(n, dtype=np.int64)
+    state = {"next": 0, "sent_ns": 0}
+    done = threading.Event()
+    links: list[local.ArbiterLink] = []
+
+    def on_messages(items: list[tuple[str, bytes]]) -> None:
+        now = time.perf_counter_ns()
+        for _, payload in items:
+            seq = struct.unpack("<q", payload)[0]
+            if seq != state["next"]:
+                continue
+            rtt_ns[seq] = now - state["sent_ns"]
+            state["next"] = seq + 1
+            if seq + 1 == n:
+                done.set()
+                return
+            state["sent_ns"] = time.perf_counter_ns()
+            links[0].send(struct.pack("<q", seq + 1))
+
+    listener = local.LocalListener(local.local_address(run, "bench"),
+                                   lambda link, _: links.append(link), on_messages,
+                                   lambda _: None, lambda: None)
+    listener.start()
+    proc = subprocess.Popen([sys.executable, "-m", "hil.bench", "_echo_local", "--address",
+                             listener.address, "--run", run], stdout=subprocess.PIPE,
+                            text=True, stdin=subprocess.DEVNULL)
+    try:
+        _readline(proc, "READY")
+        state["sent_ns"] = time.perf_counter_ns()
+        links[0].send(struct.pack("<q", 0))
+        if not done.wait(_GUARD_S):
+            raise RuntimeError(f"local-link round trips: {state['next']} of {n} in "
+                               f"{_GUARD_S:.0f} s")
+    finally:
+        listener.close()  # the echo sees its link close and exits
+        _stop(proc)
+    us = rtt_ns / 1e3
+    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)),
+            "n": float(n)}
 
 
 def zenoh_round_trip_us(n: int = 2000) -> dict[str, float]:
@@ -704,12 +768,14 @@ def _loop_bench(args: argparse.Namespace) -> int:
     import tempfile
 
     rtt = zenoh_round_trip_us()  # before the runs, on the machine as they find it
+    link_rtt = local_round_trip_us()
     results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="hil-loop-") as tmp:
         for n in (int(x) for x in args.sails.split(",")):
             results.append(loop_figures(n, args.duration, Path(tmp), args.devices))
     if args.json:
         print(json.dumps({"loop": results, "zenoh_round_trip_us": rtt,
+                          "local_link_round_trip_us": link_rtt,
                           "references": REFERENCES}, indent=1))
         return 0
     print("hil bench loop: lockstep, every process real (world, devices, buses, flight "
@@ -740,12 +806,15 @@ def _loop_bench(args: argparse.Namespace) -> int:
         for stage, ms in ip["stage_ms_per_frame"].items():
             print(f"        {ms:8.3f} ms  {stage}")
     rounds = results[0]["rounds_per_frame_per_bus"] if results else 0.0
-    floor_ms = rounds * rtt["p50_us"] / 1e3
-    print(f"  zenoh round trip between the arbiter's router process and a client process "
-          f"that answers at once (a lockstep round with no work in it): p50 "
-          f"{rtt['p50_us']:.0f} µs, p99 {rtt['p99_us']:.0f} µs; {rounds:.1f} rounds a frame "
-          f"cost a bus at least {floor_ms:.2f} ms"
+    floor_ms = rounds * link_rtt["p50_us"] / 1e3
+    print(f"  local-link round trip between a link hub's thread (as the arbiter's) and a node "
+          f"process that answers at once (a lockstep round with no work in it): p50 "
+          f"{link_rtt['p50_us']:.0f} µs, p99 {link_rtt['p99_us']:.0f} µs; {rounds:.1f} rounds "
+          f"a frame cost a bus at least {floor_ms:.2f} ms"
           + (f" (≤ {1e3 / floor_ms:.0f}× from the rounds alone)" if floor_ms > 0 else ""))
+    print(f"  zenoh round trip between the arbiter's router process and a client process "
+          f"(the world's ticks and images, and nodes on another host, travel on zenoh): p50 "
+          f"{rtt['p50_us']:.0f} µs, p99 {rtt['p99_us']:.0f} µs")
     print(f"  references: {REFERENCES}")
     return 0
 
@@ -782,6 +851,10 @@ def main(argv: list[str] | None = None) -> int:
     for opt in ("--endpoint", "--run"):
         e.add_argument(opt, required=True)
     e.set_defaults(func=_echo_main)
+    el = sub.add_parser("_echo_local", help=argparse.SUPPRESS)
+    for opt in ("--address", "--run"):
+        el.add_argument(opt, required=True)
+    el.set_defaults(func=_echo_local_main)
     r = sub.add_parser("_router", help=argparse.SUPPRESS)
     r.add_argument("--endpoint", required=True)
     r.set_defaults(func=_router_main)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -13,6 +14,7 @@ from hil.bench import (
     LOOP_DEVICES,
     _cpu_by_stage,
     _loop_scenario,
+    local_round_trip_us,
     loop_figures,
     zenoh_round_trip_us,
 )
@@ -77,10 +79,12 @@ def test_the_all_devices_loop_runs_every_device_process(tmp_path: Path) -> None:
 
 
 @pytest.mark.system
-def test_the_round_trip_reference_measures_every_ping() -> None:
-    rtt = zenoh_round_trip_us(200)
+@pytest.mark.parametrize("measure", [zenoh_round_trip_us, local_round_trip_us],
+                         ids=["zenoh", "local-link"])
+def test_the_round_trip_reference_measures_every_ping(measure: Any) -> None:
+    rtt = measure(200)
     assert rtt["n"] == 200
-    # a round trip through the loopback takes some µs, and never less than nothing
+    # a round trip between two processes takes some µs, and never less than nothing
     assert 1.0 < rtt["p50_us"] <= rtt["p99_us"] < 5e6
 
 
