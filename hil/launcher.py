@@ -16,6 +16,8 @@ Order of events:
 7. every child gets SIGTERM, then SIGKILL if it has not gone within a few seconds; the
    summary is written. No process is left behind.
 
+In lockstep every child (the arbiter too) runs under SCHED_BATCH (:func:`batch_scheduling`).
+
 Faults (:mod:`hil.faults`): bus faults go to the arbiter (``--faults``), device and image
 faults into the configs of the processes that apply them; the launcher watches the world's
 clock ticks and logs each fault in ``events.jsonl`` when it fires and when it clears
@@ -73,6 +75,29 @@ def _die_with_parent() -> None:
     # that started it goes (a launcher killed with SIGKILL leaves nothing behind).
     if _PRCTL is not None:
         _PRCTL(PR_SET_PDEATHSIG, int(signal.SIGKILL))
+
+
+def _die_with_parent_batch() -> None:
+    # Lockstep: SCHED_BATCH as well (see batch_scheduling).
+    _die_with_parent()
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+
+
+ENV_SCHED_BATCH = "HIL_SCHED_BATCH"
+
+
+def batch_scheduling(time_mode: str) -> bool:
+    """Whether a run's processes get Linux's SCHED_BATCH policy: in lockstep, unless
+    ``$HIL_SCHED_BATCH`` is ``0``.
+
+    Lockstep is throughput, and its rounds are messages from one process to another: under
+    the default policy the woken receiver preempts the sender in the middle of its
+    ``send()`` (a non-blocking socket send took 60-110 µs on average in the arbiter, 33-40
+    µs under SCHED_BATCH), and the sender runs again only after it. SCHED_BATCH keeps
+    full time slices and only gives up preemption on wake-up; it needs no privilege. Real
+    time keeps the default: there a woken device must run at once."""
+    return time_mode == "lockstep" and os.environ.get(ENV_SCHED_BATCH, "1") != "0"
 
 
 class RunError(HilError):
@@ -158,6 +183,8 @@ class Launcher:
         self.stop_requested = threading.Event()
         self.outcome = "running"
         self.failure: str | None = None
+        self._preexec = (_die_with_parent_batch
+                         if batch_scheduling(sc.data["run"]["time_mode"]) else _die_with_parent)
 
     # -- processes --------------------------------------------------------------------------
     def _start_child(self, p: Proc, cfg_dir: Path, log_dir: Path) -> Child:
@@ -171,7 +198,7 @@ class Launcher:
         log = (log_dir / f"{p.name}.log").open("ab")
         popen = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL, start_new_session=True,
-                                 preexec_fn=_die_with_parent)
+                                 preexec_fn=self._preexec)
         child = Child(p, popen, log)
         self.children.append(child)
         return child
@@ -204,7 +231,7 @@ class Launcher:
         self.arbiter_log = (log_dir / "arbiter.log").open("w")
         self.arbiter = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.arbiter_log,
                                         stdin=subprocess.DEVNULL, text=True,
-                                        start_new_session=True, preexec_fn=_die_with_parent)
+                                        start_new_session=True, preexec_fn=self._preexec)
         assert self.arbiter.stdout is not None
         ready, _, _ = select.select([self.arbiter.stdout], [], [], START_TIMEOUT_S)
         line = self.arbiter.stdout.readline() if ready else ""  # READY, or EOF if it died

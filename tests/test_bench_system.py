@@ -47,6 +47,10 @@ def test_flight_software_holds_theta_and_the_run_folder_is_complete(hil_bench) -
     assert t.body("sail0").sun_visible
     frames = bench.assert_can("sail0", 0x0B0, within_sim_s=5, count=3)
     assert all(m.dlc == 4 for m in frames)
+    assert bench.run.arbiter is not None
+    # Lockstep: every process of the run under SCHED_BATCH (no preemption on wake-up).
+    assert {os.sched_getscheduler(p) for p in [bench.run.arbiter.pid, *(
+        c.popen.pid for c in bench.run.children)]} == {os.SCHED_BATCH}
     assert bench.wait_done() == 0
     out = bench.run.out
     summary = json.loads((out / "summary.json").read_text())
@@ -87,6 +91,10 @@ def test_flight_software_holds_theta_and_the_run_folder_is_complete(hil_bench) -
 def test_real_time_mode_paces_the_world_and_dates_bus_frames_in_sim_time(hil_bench) -> None:  # type: ignore[no-untyped-def]
     bench: Bench = hil_bench(SINGLE, "run.duration_s=150", "run.time_mode=realtime",
                              "run.realtime_factor=20")
+    bench.await_telemetry(lambda t: t.sim_time_s >= 1, within_sim_s=30)  # every process up
+    assert bench.run.arbiter is not None
+    assert {os.sched_getscheduler(p) for p in [bench.run.arbiter.pid, *(
+        c.popen.pid for c in bench.run.children)]} == {os.SCHED_OTHER}, "real time: default"
     assert bench.wait_done() == 0
     out = bench.run.out
     summary = json.loads((out / "summary.json").read_text())
