@@ -36,7 +36,8 @@ import can
 from hil import HilError
 from hil.vcan.bits import CAN_FD_LENGTHS
 
-__all__ = ["COMMANDS", "build_parser", "format_log_line", "main", "parse_frame"]
+__all__ = ["COMMANDS", "build_parser", "format_frame_line", "format_log_line", "main",
+           "parse_frame"]
 
 CAN_ERR_FLAG = 0x20000000
 CANFD_BRS = 0x01
@@ -63,18 +64,27 @@ def format_log_line(msg: can.Message, channel: str) -> str:
     frames with ``CAN_ERR_FLAG`` in the id, as ``candump -l`` writes them.
     ``msg.timestamp`` is written as is (the hil bus gives bus time in seconds).
     """
-    ts = f"({msg.timestamp:.6f}) {channel} "
-    if msg.is_error_frame:
-        return f"{ts}{CAN_ERR_FLAG | msg.arbitration_id:08X}#{bytes(msg.data).hex().upper()}"
-    ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
-    if msg.is_remote_frame:
-        return f"{ts}{ident}#R{msg.dlc if msg.dlc else ''}"
-    if msg.is_fd:
-        nibble = (CANFD_BRS if msg.bitrate_switch else 0) | (
-            CANFD_ESI if msg.error_state_indicator else 0
-        )
-        return f"{ts}{ident}##{nibble:X}{bytes(msg.data).hex().upper()}"
-    return f"{ts}{ident}#{bytes(msg.data).hex().upper()}"
+    return format_frame_line(
+        msg.timestamp, channel, msg.arbitration_id, bytes(msg.data), msg.dlc,
+        extended=msg.is_extended_id, remote=msg.is_remote_frame, fd=msg.is_fd,
+        brs=msg.bitrate_switch, esi=msg.error_state_indicator, error=msg.is_error_frame)
+
+
+def format_frame_line(timestamp: float, channel: str, ident: int, data: bytes, dlc: int, *,
+                      extended: bool = False, remote: bool = False, fd: bool = False,
+                      brs: bool = False, esi: bool = False, error: bool = False) -> str:
+    """:func:`format_log_line` of a frame given by its fields (no Message to build: the
+    recorder writes every frame of every bus)."""
+    ts = f"({timestamp:.6f}) {channel} "
+    if error:
+        return f"{ts}{CAN_ERR_FLAG | ident:08X}#{data.hex().upper()}"
+    text_id = f"{ident:08X}" if extended else f"{ident:03X}"
+    if remote:
+        return f"{ts}{text_id}#R{dlc if dlc else ''}"
+    if fd:
+        nibble = (CANFD_BRS if brs else 0) | (CANFD_ESI if esi else 0)
+        return f"{ts}{text_id}##{nibble:X}{data.hex().upper()}"
+    return f"{ts}{text_id}#{data.hex().upper()}"
 
 
 def _hex_bytes(text: str, what: str) -> bytes:

@@ -540,11 +540,16 @@ class Recorder:
             self._tele_file.flush()
 
     def can_line(self, channel: str, line: str) -> None:
+        self.can_lines(channel, [line])
+
+    def can_lines(self, channel: str, lines: list[str]) -> None:
+        if not lines:
+            return
         with self._lock:
-            self.frames[channel] = self.frames.get(channel, 0) + 1
+            self.frames[channel] = self.frames.get(channel, 0) + len(lines)
             f = self._dumps.get(channel)
             if f is not None and not f.closed:  # a late delivery after close: counted only
-                f.write(line + "\n")
+                f.write("\n".join(lines) + "\n")
 
     def close(self) -> None:
         with self._lock:
@@ -555,6 +560,10 @@ class Recorder:
                 f.flush()
                 os.fsync(f.fileno())
                 f.close()
+
+
+# The flight software's frames the launcher reads as they pass (estimates, agent, health).
+_READ_IDS = frozenset((0x410, 0x412, 0x413, 0x414))
 
 
 def _raw_to_message(rec: Any, channel: str) -> Any:
@@ -920,8 +929,20 @@ class Run(Launcher):
             fn(t)
 
     def _on_rx(self, channel: str, payload: bytes) -> None:
-        from hil.cli import format_log_line
-        from hil.vcan.wire import KIND_EVENT, KIND_RX, BusEvent, EventKind, iter_rx_records
+        from hil.cli import format_frame_line
+        from hil.vcan.wire import (
+            FLAG_BRS,
+            FLAG_ERROR,
+            FLAG_ESI,
+            FLAG_EXTENDED,
+            FLAG_FD,
+            FLAG_REMOTE,
+            KIND_EVENT,
+            KIND_RX,
+            BusEvent,
+            EventKind,
+            iter_rx_records,
+        )
 
         if payload and payload[0] == KIND_EVENT:
             # Bus events travel on the same key; a lockstep TIME event says every frame up
@@ -944,23 +965,33 @@ class Run(Launcher):
             self.events("malformed", source=f"can/{channel}")
             return
         last = self._last_seq.get(channel, -1)
+        lines: list[str] = []
+        listeners = self.can_listeners
         for rec in records:
-            seq, to = rec[0], rec[4]
+            seq, t0, _t1, _sender, to, ident, flags, dlc, data = rec
             if seq == last:
                 continue  # per-recipient copies of one frame: the wire saw it once
             last = seq
-            msg = _raw_to_message(rec, channel)
-            if msg.is_error_frame and to:
+            error = bool(flags & FLAG_ERROR)
+            if error and to:
                 continue  # a node's own controller state, not something on the wire
-            self.recorder.can_line(channel, format_log_line(msg, channel))
+            # The line from the record's fields: a Message only for the frames read below.
+            lines.append(format_frame_line(
+                t0 / 1e9, channel, ident, bytes(data), dlc, extended=bool(flags & FLAG_EXTENDED),
+                remote=bool(flags & FLAG_REMOTE), fd=bool(flags & FLAG_FD),
+                brs=bool(flags & FLAG_BRS), esi=bool(flags & FLAG_ESI), error=error))
+            if not (listeners or (ident in _READ_IDS and not error)):
+                continue
+            msg = _raw_to_message(rec, channel)
             if msg.arbitration_id in (0x410, 0x413) and not msg.is_error_frame:
                 self._on_estimates(channel, msg)
             elif msg.arbitration_id == 0x412 and not msg.is_error_frame:
                 self._on_agent(channel, msg)
             elif msg.arbitration_id == 0x414 and not msg.is_error_frame:
                 self._on_health(channel, msg)
-            for fn in self.can_listeners:
+            for fn in listeners:
                 fn(channel, msg)
+        self.recorder.can_lines(channel, lines)
         self._last_seq[channel] = last
 
     @staticmethod
@@ -1076,7 +1107,15 @@ class Run(Launcher):
 
         from devices.icd import load_database
         from envsim.constants import get_constants
-        from envsim.wire import ClockTick, WorldStatus, clock_key, key, new_run_id, zenoh_config
+        from envsim.wire import (
+            ClockTick,
+            WorldStatus,
+            clock_key,
+            direct_callback,
+            key,
+            new_run_id,
+            zenoh_config,
+        )
         from hil.faults import from_scenario
         from hil.vcan.wire import log_key, node_token_wildcard
 
@@ -1168,8 +1207,11 @@ class Run(Launcher):
                 subs = [
                     session.declare_subscriber(clock_key(self.run_id), on_tick),
                     session.declare_subscriber(key(self.run_id, "ctl", "held"), on_held),
-                    session.declare_subscriber(key(self.run_id, "truth"),
-                                               lambda s: self._on_truth(bytes(s.payload))),
+                    # Truth and the bus logs, a dozen samples a frame, are recorded on
+                    # zenoh's own thread: handing each to a Python thread of its
+                    # subscriber cost every one a wake-up. Their handlers never wait.
+                    session.declare_subscriber(key(self.run_id, "truth"), direct_callback(
+                        lambda s: self._on_truth(bytes(s.payload)))),
                     session.declare_subscriber(key(self.run_id, "world", "status"), on_status),
                     session.liveliness().declare_subscriber(key(self.run_id, "proc", "*"),
                                                             on_token, history=True),
@@ -1177,7 +1219,7 @@ class Run(Launcher):
                 for sail in self.sc.sails:
                     ch = sail["name"]
                     subs.append(session.declare_subscriber(
-                        log_key(self.run_id, ch), self._rx_handler(ch)))
+                        log_key(self.run_id, ch), direct_callback(self._rx_handler(ch))))
                     subs.append(session.liveliness().declare_subscriber(
                         node_token_wildcard(self.run_id, ch), on_token, history=True))
                 if self.mcap is not None:  # before any process starts: nothing is missed
