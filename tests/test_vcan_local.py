@@ -3,6 +3,7 @@ Unix socket; nodes on zenoh share the same bus and see the same wire."""
 
 from __future__ import annotations
 
+import json
 import socket
 import threading
 from collections.abc import Callable, Iterator
@@ -10,6 +11,8 @@ from typing import TYPE_CHECKING, Any
 
 import can
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from hil.vcan import local
 from hil.vcan.interface import VcanInitializationError
@@ -175,3 +178,59 @@ def test_a_lockstep_node_on_its_link_wakes_select_on_fileno_and_recv_reads_the_l
             got.append(m.arbitration_id)
     assert got == [0x100 + i for i in range(5)]
     assert receiver.wait_bus_time(1_000_000, timeout=GUARD_S)  # type: ignore[attr-defined]
+
+
+# -- hostile local-link traffic ----------------------------------------------------------------
+
+_HELLO_FIELDS = st.fixed_dictionaries({}, optional={
+    "schema": st.one_of(st.just(1), st.integers(-3, 3), st.text(max_size=3)),
+    "run": st.one_of(st.just("hostile"), st.text(max_size=12)),
+    "channel": st.one_of(st.just("sail0"), st.text(max_size=12)),
+    "node": st.one_of(st.just("n"), st.text(max_size=40)),
+    "session": st.one_of(st.just("s"), st.text(max_size=12), st.integers()),
+    "route": st.one_of(st.sampled_from(["all", "own"]), st.text(max_size=5)),
+})
+_FIRST = st.one_of(st.binary(max_size=200),
+                   _HELLO_FIELDS.map(lambda d: local.HELLO + json.dumps(d).encode()))
+
+
+@pytest.fixture(scope="module")
+def hostile_arbiter() -> Iterator[Any]:
+    from hil.vcan.arbiter import Arbiter, ArbiterConfig
+
+    arb = Arbiter(ArbiterConfig(channels=("sail0",), run="hostile", mode="lockstep"))
+    arb.start()
+    try:
+        yield arb
+    finally:
+        arb.close()
+
+
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(first=_FIRST, rest=st.lists(st.binary(min_size=1, max_size=120), max_size=4))
+def test_hostile_local_link_traffic_is_refused_or_counted_never_a_crash(
+    hostile_arbiter: Any, first: bytes, rest: list[bytes]
+) -> None:
+    bus = hostile_arbiter.buses["sail0"]
+    address = bus.listener.address
+    before = bus.stats()
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    raw.settimeout(GUARD_S)
+    try:
+        raw.connect("\0" + address[1:])
+        if first:  # SEQPACKET carries no empty message: an empty one is a close
+            raw.send(first)
+        answer = raw.recv(4096) if first else b""
+        if answer == local.OK:
+            for payload in rest:  # as messages of a node that is not attached: counted
+                raw.send(payload)
+    finally:
+        raw.close()
+    # A refusal is counted before its answer goes out; a stranger's frames are never taken.
+    after = bus.stats()
+    if first and answer != local.OK:
+        assert answer[:1] == local.NO
+        assert after["local_links_refused"] == before["local_links_refused"] + 1
+    assert after["frames_submitted"] == before["frames_submitted"], "no stranger's frame"
+    assert hostile_arbiter.hub._thread.is_alive(), "the links' thread survives"
