@@ -753,7 +753,7 @@ def loop_figures(n_sails: int, duration_s: float, workdir: Path,
         "machine_busy": busy,  # share of all CPUs busy during the run (everything)
         "others_busy": max(0.0, busy - ours_s / (wall * cores)),
         "stage_ms_per_frame": {
-            "CAN lockstep rounds (arbiters waiting for the nodes they delivered to: zenoh "
+            "CAN lockstep rounds (arbiters waiting for the nodes they delivered to: link "
             "hops + device and flight software reactions), summed over buses":
                 1e3 * wait_s / frames,
         },

@@ -21,9 +21,9 @@ Bus time, integer ns, comes from one of two clocks:
     sent, not when it arrived. A transmission is decided at its start of frame, and its
     delivery goes out then; each receiver holds it until the wall clock reaches its
     ``t_end_ns``. So a frame reaches the apps at its end of frame, or as soon after as
-    the two zenoh hops allow, and the hop to the receivers runs while the frame is still
-    on the wire. The scheduler sleeps on an Event with a timeout to the wire's next start
-    (no busy loop), and a new submission wakes it.
+    the two hops (local link or zenoh) allow, and the hop to the receivers runs while the
+    frame is still on the wire. The scheduler sleeps on an Event with a timeout to the
+    wire's next start (no busy loop), and a new submission wakes it.
 ``lockstep``
     Simulated time. After the :class:`envsim.wire.ClockTick` at t on ``ants/<run>/clock``
     the wire may run to t + ``frame_ns``, no further. Nodes stamp each frame with the bus
