@@ -261,3 +261,24 @@ def spawn(tmp_path: Path) -> Iterator[Callable[..., Child]]:
     finally:
         for child in children:
             reap(child.proc)
+
+
+@pytest.fixture
+def bus_on() -> Iterator[Callable[..., Any]]:
+    """``bus_on(arbiter, channel="sail0", **kw)`` opens a python-can ``hil`` bus on that
+    arbiter; every bus opened is shut down at teardown, pass or fail."""
+    import can
+
+    buses: list[can.BusABC] = []
+
+    def open_bus(arb: ArbiterProcess, channel: str = "sail0", **kw: Any) -> can.BusABC:
+        bus = can.Bus(interface="hil", channel=channel, endpoint=arb.endpoint, run=arb.run,
+                      **kw)
+        buses.append(bus)
+        return bus
+
+    try:
+        yield open_bus
+    finally:
+        for b in buses:
+            b.shutdown()

@@ -24,23 +24,6 @@ if TYPE_CHECKING:
 GUARD_S = 60.0
 
 
-@pytest.fixture
-def bus_on() -> Iterator[Callable[..., can.BusABC]]:
-    buses: list[can.BusABC] = []
-
-    def open_bus(arb: ArbiterProcess, **kw: Any) -> can.BusABC:
-        bus = can.Bus(interface="hil", channel="sail0", endpoint=arb.endpoint, run=arb.run,
-                      **kw)
-        buses.append(bus)
-        return bus
-
-    try:
-        yield open_bus
-    finally:
-        for b in buses:
-            b.shutdown()
-
-
 def _address(arb: ArbiterProcess, channel: str = "sail0") -> str:
     for reply in arb.session().get(local_key(arb.run, channel), timeout=10):
         if reply.ok is not None:

@@ -13,7 +13,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -111,23 +111,6 @@ def test_killed_node_does_not_wedge_the_bus(
     stats = arb.stats("sail0")
     assert stats["nodes"]["n0"]["attached"] is False, "the dead node was detached"
     assert arb.alive()
-
-
-@pytest.fixture
-def bus_on(request: pytest.FixtureRequest) -> Iterator[Callable[..., can.BusABC]]:
-    buses: list[can.BusABC] = []
-
-    def open_bus(arb: ArbiterProcess, channel: str = "sail0", **kw: Any) -> can.BusABC:
-        bus = can.Bus(interface="hil", channel=channel, endpoint=arb.endpoint, run=arb.run,
-                      **kw)
-        buses.append(bus)
-        return bus
-
-    try:
-        yield open_bus
-    finally:
-        for b in buses:
-            b.shutdown()
 
 
 def test_malformed_input_is_rejected_counted_and_survived(
