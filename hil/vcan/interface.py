@@ -516,12 +516,8 @@ class HilBus(can.BusABC):
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left <= 0:
                 break
-            if self._closed or self._link_closed:
-                with self._time_cond:
-                    self._time_cond.wait(PULL_RETRY_S if left is None else min(left, PULL_RETRY_S))
-                continue
-            if not self._pump(left):
-                with self._time_cond:
+            if self._closed or self._link_closed or not self._pump(left):
+                with self._time_cond:  # another thread reads (or none can): its news
                     self._time_cond.wait(PULL_RETRY_S if left is None else min(left, PULL_RETRY_S))
         return bool(ok)
 
