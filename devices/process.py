@@ -15,6 +15,13 @@ frame, divided by the run's real-time factor (:class:`TimedSender`). So a sun re
 scheduled 10 ms after the tick follows the clock's beacon of that tick, as on a real bus,
 instead of racing it.
 
+In lockstep on the bench's bus the devices that send on the world's frames (the clock,
+the actuator, and those below) take the world's ticks from their bus
+(``bus.lockstep_on_tick``): the arbiter relays each one, behind every delivery before its
+time, on the device's link, and the main loop handles it from ``recv()``. A zenoh sample
+from the world cost the device's process three of zenoh's threads' wake-ups each frame.
+Elsewhere (real time, SocketCAN) they subscribe to the world's clock key.
+
 Devices that act on the world other than by turning (their logic has ``take_effects``:
 the stereo rig, the LEDs, the shutters) handle the world's ticks in their main loop, in bus
 order: on the tick at t they first take every frame their lockstep bus delivers before t
@@ -544,20 +551,32 @@ def main(argv: Sequence[str] | None = None) -> int:
                  and wait_either is not None)
         frame_ends: queue.SimpleQueue[int] = queue.SimpleQueue()
 
+        def on_world_tick(t: int, from_bus: bool) -> None:
+            # From the world on zenoh's thread, or relayed by the lockstep bus from recv()
+            # on the main loop's thread (which looks at its queues before it waits: no wake).
+            if dev.synced:  # handled by the main loop, in bus order
+                ticks.put(t)
+            else:
+                dev.on_tick(t)
+                if watch:
+                    frame_ends.put(t + dev.frame_ns)
+            if not from_bus and (dev.synced or watch):
+                wake()
+
         def on_clock(sample: Any) -> None:
             try:
                 tick = ClockTick.unpack(bytes(sample.payload))
             except ValueError:
                 dev.malformed += 1
                 return
-            if dev.synced:  # handled by the main loop, in bus order
-                ticks.put(tick.sim_time_ns)
-                wake()
-            else:
-                dev.on_tick(tick.sim_time_ns)
-                if watch:
-                    frame_ends.put(tick.sim_time_ns + dev.frame_ns)
-                    wake()
+            on_world_tick(tick.sim_time_ns, False)
+
+        def on_bus_tick(t: int) -> None:
+            try:
+                on_world_tick(t, True)
+            except Exception:
+                crashed.append(traceback.format_exc())  # as zenoh's callbacks (direct())
+                stop.set()
 
         def on_sense(payload: bytes) -> None:
             try:
@@ -620,7 +639,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             subs.append(session.declare_subscriber(key(run, "sense", sail, "shutter"),
                                                    of_payload(on_shutter)))
         if kind in ("clock", "actuator") or dev.synced:
-            subs.append(session.declare_subscriber(clock_key(run), direct(on_clock)))
+            # Lockstep on the bench's bus: the world's ticks come relayed on the bus, in
+            # bus order, one link message each (a zenoh sample cost this process three of
+            # zenoh's threads' wake-ups); elsewhere from the world's clock key.
+            relay = getattr(bus, "lockstep_on_tick", None) if dev.lockstep else None
+            if relay is not None and relay(on_bus_tick):
+                bus.barrier()  # type: ignore[attr-defined]  # before our token: frame 0
+            else:
+                subs.append(session.declare_subscriber(clock_key(run), direct(on_clock)))
         if kind == "sunsensor":
             subs.append(session.declare_subscriber(key(run, "sense", sail, "sunsensor"),
                                                    of_payload(on_sense)))
@@ -666,9 +692,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     dev.on_frame_end(pending_end)
                     pending_end = None
                 continue
-            _wait_readable(bus, wake_r, 0.2)
-            with contextlib.suppress(BlockingIOError):
-                os.read(wake_r, 4096)
+            if ticks.empty():
+                _wait_readable(bus, wake_r, 0.2)
+                with contextlib.suppress(BlockingIOError):
+                    os.read(wake_r, 4096)
             while True:
                 try:
                     t = ticks.get_nowait()

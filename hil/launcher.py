@@ -1573,6 +1573,7 @@ class Run(Launcher):
                     "error_frames": st.get("error_frames"),
                     "missed_barriers": st.get("missed_barriers"),
                     "lockstep_rounds": st.get("lockstep_rounds"),
+                    "ticks_relayed": st.get("ticks_relayed"),
                     "lockstep_round_wait_s": st.get("lockstep_round_wait_s"),
                     "lockstep_last_to_catch_up": st.get("lockstep_last_to_catch_up"),
                     "nodes": st.get("nodes"),

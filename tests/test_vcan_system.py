@@ -307,6 +307,64 @@ def test_a_node_catching_up_wakes_for_frames_and_for_bus_time_not_by_polling(
     waiter.join()
 
 
+@TRANSPORTS
+def test_the_worlds_ticks_come_relayed_in_bus_order_each_once(
+    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any], transport: str
+) -> None:
+    # A device that sends on the world's frames takes the ticks from its bus: each tick at
+    # t once, in order, after every frame that ends by t and before any that ends later.
+    # The world runs ahead here (four ticks at once, as a world with no actuator to wait
+    # for), so the arbiter relays ticks it took frames ago.
+    arb = arbiter_factory(["sail0"], mode="lockstep", extra=["--frame-ms", "1"])
+    sender = bus_on(arb, node="sender", transport=transport)
+    dev = bus_on(arb, node="dev", transport=transport, lockstep_ticked=True,
+                 can_filters=[{"can_id": 0x100, "can_mask": 0x7FF}])
+    everything = bus_on(arb, node="all", transport=transport, receive_own_messages=True)
+    assert not everything.lockstep_on_tick(lambda t: None), "the all route gets no ticks"
+    everything.shutdown()  # it would take every frame and never answer
+    got: list[can.Message] = []
+    ticks: list[tuple[int, int]] = []  # (tick, frames taken before it)
+
+    def on_tick(t_ns: int) -> None:
+        ticks.append((t_ns, len(got)))
+        dev.lockstep_ready(t_ns + 1_000_000)  # quiet until the next frame, as a device
+
+    assert dev.lockstep_on_tick(on_tick)
+    dev.barrier()
+    n = 30  # 8 data bytes at 1 Mbit/s: 111-135 us each, about 4 ms of wire
+    send_numbered(sender, n)
+    assert sender.query_stats()["frames_submitted"] == n
+    session = arb.session()
+    frame_ticks = [k * 1_000_000 for k in range(5)]
+    for t_ns in frame_ticks:
+        session.put(clock_key(arb.run), ClockTick(t_ns).pack())
+    deadline = time.monotonic() + GUARD_S
+    while len(got) < n or len(ticks) < len(frame_ticks):
+        assert time.monotonic() < deadline, (len(got), ticks)
+        m = dev.recv(timeout=0.05)
+        if m is not None:
+            got.append(m)
+    assert [t for t, _ in ticks] == frame_ticks, "each tick once, in order"
+    assert [m.data[0] for m in got] == list(range(n))
+    ends = [round(m.timestamp * 1e9) + frame_duration_ns(frame_bits(
+        0x100, is_extended=False, is_remote=False, dlc=8, data=bytes(m.data)), 1_000_000)
+        for m in got]
+    for t_ns, before in ticks:
+        assert all(e <= t_ns for e in ends[:before]), f"tick {t_ns}: a later frame before it"
+        assert all(e > t_ns for e in ends[before:]), f"tick {t_ns}: an earlier frame after it"
+    assert 0 < ticks[1][1] < ticks[3][1] < n, "frames between the ticks"
+    stats = dev.query_stats()
+    assert stats["ticks_relayed"] == len(frame_ticks)
+
+
+def test_a_realtime_bus_relays_no_ticks(
+    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any]
+) -> None:
+    # Real time has no rounds to order a tick in: devices take it from the world's key.
+    bus = bus_on(arbiter_factory(["sail0"]), can_filters=[{"can_id": 1, "can_mask": 0x7FF}])
+    assert not bus.lockstep_on_tick(lambda t: None)
+
+
 def test_a_stopped_node_the_bench_names_is_not_waited_for(
     arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any]
 ) -> None:

@@ -35,7 +35,11 @@ Bus time, integer ns, comes from one of two clocks:
     round); a node that does not answer within ``barrier_deadline_s`` is counted as a
     missed barrier and passed over. When nothing is left to deliver up to the frame's end
     it publishes a ``TIME`` event. Same inputs, same bits. The round runs on zenoh's thread
-    that brings the last answer (no hand-over to another thread on the way).
+    that brings the last answer (no hand-over to another thread on the way). Nodes that
+    ask (``Subscribe.want_ticks``) also get each world tick as a ``TICK`` event, sent once
+    the wire has delivered everything before the tick's time: a device that sends on the
+    world's frames (the clock, the actuator) takes them in bus order from its link, one
+    message, where a zenoh sample from the world costs its process three threads' wake-ups.
 
 Nodes attach and detach through zenoh liveliness tokens: a node process that dies (even by
 SIGKILL) loses its TCP link, zenoh withdraws its token, and the arbiter detaches it; its
@@ -74,8 +78,8 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
-from collections.abc import Callable, Iterable
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, TextIO
 
@@ -138,6 +142,7 @@ log = logging.getLogger(__name__)
 
 TX_QUEUE_SAMPLES = 8192  # zenoh-side buffer of tx samples; full → back-pressure, not loss
 CLOCK_QUEUE_SAMPLES = 1024  # world ticks waiting for the arbiter's clock thread
+TICKS_KEPT = 4096  # lockstep: the world's latest ticks, for the buses to relay (TICK)
 TX_DRAIN_MAX = 256  # tx samples handled per lock acquisition
 RECENT_LOAD_SECONDS = 60  # load_per_second entries in the stats
 RECENT_FAULTS = 200  # fault_log entries in the stats
@@ -237,6 +242,10 @@ class _Clock:
         self.tick_ns = 0  # lockstep: last sim time seen
         self.ticks = 0  # lockstep: ticks accepted
         self.ticks_rejected = 0  # malformed or going backwards
+        # The latest ticks' times, for the buses' TICK events: a bus relays a tick once its
+        # wire has delivered everything before it, which may be a few ticks later when the
+        # world runs ahead (a world with no actuator to wait for).
+        self.recent: deque[int] = deque(maxlen=TICKS_KEPT)
 
     def wall_ns(self) -> int:
         """Realtime bus time: monotonic ns since the arbiter started."""
@@ -250,7 +259,22 @@ class _Clock:
                 return False
             self.tick_ns = sim_time_ns
             self.ticks += 1
+            if not self.recent or sim_time_ns > self.recent[-1]:
+                self.recent.append(sim_time_ns)
             return True
+
+    def ticks_between(self, after_ns: int, upto_ns: int) -> list[int]:
+        """The ticks taken at times in (``after_ns``, ``upto_ns``], in order (of the last
+        :data:`TICKS_KEPT`)."""
+        out: list[int] = []
+        with self._lock:
+            for t in reversed(self.recent):
+                if t <= after_ns:
+                    break
+                if t <= upto_ns:
+                    out.append(t)
+        out.reverse()
+        return out
 
 
 @dataclass
@@ -273,6 +297,7 @@ class _Route:
     filters: tuple[CanFilter, ...] | None = None
     receive_own: bool = True
     want_time: bool = False
+    want_ticks: bool = False
     last_seq: int = -1  # seq of the last delivery it was sent: lockstep, it owes an Idle
     _takes: dict[tuple[int, bool], bool] = field(default_factory=dict)
 
@@ -294,6 +319,7 @@ class _Route:
     def subscribe(self, sub: Subscribe) -> None:
         self.filters, self.receive_own = sub.filters, sub.receive_own
         self.want_time = self.want_time or sub.want_time
+        self.want_ticks = self.want_ticks or sub.want_ticks
         self._takes.clear()
 
 
@@ -357,6 +383,8 @@ class _Bus:
         # Nodes the bench has stopped (SIGSTOP): owed no answer, their promise not kept to.
         self.paused: set[str] = set()
         self.last_time_ns = -1  # lockstep: the last TIME event's bus time
+        self.last_tick_ns = -1  # lockstep: the last world tick relayed (TICK events)
+        self.ticks_relayed = 0
         self.log_items: list[BusEvent | list[Delivery]] = []  # lockstep: not yet published
         self.log_deliveries = 0
         self.missed_barriers = 0
@@ -760,10 +788,12 @@ class _Bus:
     # -- deliveries -------------------------------------------------------------------------
 
     def _plan(self, events: list[tuple[str | None, BusEvent]], deliveries: list[Delivery],
-              time_event_ns: int | None = None) -> list[tuple[str | None, bytes]]:
-        """What to publish for these events and deliveries, in order, as (destination,
-        payload): a node's own key, or None for the bus's rx stream. Marks what each node
-        was sent (``_Route.last_seq``) and queues everything for the log. Under the lock."""
+              time_event_ns: int | None = None, ticks: Sequence[int] = ()
+              ) -> list[tuple[str | None, bytes]]:
+        """What to publish for these events, deliveries and relayed world ticks, in order,
+        as (destination, payload): a node's own key, or None for the bus's rx stream. Marks
+        what each node was sent (``_Route.last_seq``) and queues everything but the ticks
+        for the log. Under the lock."""
         plan: list[tuple[str | None, bytes]] = []
         routes = self.attached
         to_all = any(not r.own for r in routes.values())
@@ -801,6 +831,11 @@ class _Bus:
                 plan.append((None, payload))
             plan.extend((r.key, payload) for r in routes.values() if r.own and r.want_time)
             self.log_items.append(ev)
+        if ticks:
+            keys = [r.key for r in routes.values() if r.own and r.want_ticks]
+            for t in ticks:
+                payload = BusEvent(EventKind.TICK, 0, "", t, mode=Mode.LOCKSTEP).pack()
+                plan.extend((k, payload) for k in keys)
         self.rx_messages_published += len(plan)
         return plan
 
@@ -1001,8 +1036,16 @@ class _Bus:
                         # Nothing left to deliver up to safe and nobody to answer: every
                         # delivery up to there is out.
                         time_event = self.last_time_ns = safe
-                plan = self._plan(events, deliveries, time_event) if (
-                    events or deliveries or time_event is not None) else []
+                ticks: list[int] = []
+                if clock.tick_ns > self.last_tick_ns and self.last_time_ns > self.last_tick_ns:
+                    # The world's ticks whose time the wire has reached: relayed to the nodes
+                    # that asked, behind every delivery before them.
+                    ticks = clock.ticks_between(self.last_tick_ns, self.last_time_ns)
+                    if ticks:
+                        self.last_tick_ns = ticks[-1]
+                        self.ticks_relayed += len(ticks)
+                plan = self._plan(events, deliveries, time_event, ticks) if (
+                    events or deliveries or time_event is not None or ticks) else []
                 if deliveries and self._behind():
                     self._waiting_since = self.published_at = time.monotonic()
                 flush = time_event is not None or self.log_deliveries >= LOG_FLUSH_DELIVERIES
@@ -1043,6 +1086,7 @@ class _Bus:
                 "clock_origin_monotonic_ns": self.clock.origin_monotonic_ns,
                 "ticks": self.clock.ticks,
                 "ticks_rejected": self.clock.ticks_rejected,
+                "ticks_relayed": self.ticks_relayed,
                 "frames_delivered": s.frames_delivered,
                 "frames_dropped": s.frames_dropped,
                 "deliveries_published": self.deliveries_published,

@@ -31,7 +31,9 @@ Semantics, as close to SocketCAN as the model allows:
   transmit time, as SocketCAN's SO_TXTIME. When the app waits in ``recv()`` with nothing
   queued, the bus tells the arbiter it is caught up (an ``Idle`` message); a device that
   also sends on the world's ticks opens the bus with ``lockstep_ticked=True`` and calls
-  :meth:`HilBus.lockstep_ready` after each tick. The arbiter moves the wire on only when
+  :meth:`HilBus.lockstep_ready` after each tick; it takes the ticks from the bus itself
+  with :meth:`HilBus.lockstep_on_tick` (the arbiter relays each world tick once the wire
+  has delivered everything before it). The arbiter moves the wire on only when
   every node it delivered to is caught up, so runs are repeatable to the bit. A node that
   never calls ``recv()`` holds the bus until the arbiter's barrier deadline. Frames sent in
   answer to a delivery (and a ticked node's frames before its ``lockstep_ready``) travel
@@ -83,6 +85,7 @@ import threading
 import time
 import weakref
 from collections import deque
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import can
@@ -313,7 +316,9 @@ class HilBus(can.BusABC):
         self._time_cond = threading.Condition()
         self._rx_waiters = 0  # threads in wait_bus_time_or_rx(): frames queued wake them
         self._rx_lock = threading.Lock()
-        self._rx_queue: deque[tuple[can.Message, int]] = deque()  # (message, t_end_ns)
+        # (message, t_end_ns); (None, t) marks a relayed world tick at t (lockstep_on_tick)
+        self._rx_queue: deque[tuple[can.Message | None, int]] = deque()
+        self._tick_handler: Callable[[int], None] | None = None
         # Lockstep bookkeeping (see lockstep_ready and the module docstring).
         self._seen_seq = 0  # next seq after the last rx record this bus has taken in
         self._consumed_t_end = 0  # t_end of the last delivery recv() handed to the app
@@ -535,13 +540,15 @@ class HilBus(can.BusABC):
                 return
             self._on_payload(payload)
 
-    def _subscribe(self, filters: Any, want_time: bool = False) -> None:
+    def _subscribe(self, filters: Any, want_time: bool = False, want_ticks: bool = False
+                   ) -> None:
         """Own route: tell the arbiter what this node takes (only when it changes)."""
         if self._route != ROUTE_OWN or self._closed:
             return
         prev = self._subscribed
         sub = Subscribe(filters, self._receive_own,
-                        want_time or (prev is not None and prev.want_time))
+                        want_time or (prev is not None and prev.want_time),
+                        want_ticks or (prev is not None and prev.want_ticks))
         if sub == prev:
             return
         self._subscribed = sub
@@ -705,6 +712,24 @@ class HilBus(can.BusABC):
             self._promise = max(self._promise if self._promise != NEVER_NS else 0, int(until_ns))
             self._report_idle_locked(nothing_new=True)
 
+    def lockstep_on_tick(self, handler: Callable[[int], None]) -> bool:
+        """Lockstep: have the world's ticks relayed by the arbiter, ``handler(t_ns)`` called
+        for each (the frame that starts at sim time ``t_ns``), from ``recv()`` and the waits
+        for bus time, in bus order: after every delivery before ``t_ns`` has been taken.
+        The node then needs no zenoh subscription to the world's clock.
+
+        Returns False, and changes nothing, where the bus cannot: in real time, or a node
+        on the ``all`` route (no filters, own echo wanted). Other python-can buses have no
+        such method; callers use ``getattr(bus, "lockstep_on_tick", None)``. Call it before
+        the world's first tick matters (and ``barrier()`` to be sure the arbiter has it):
+        ticks before the call are not relayed.
+        """
+        if self.mode is not Mode.LOCKSTEP or self._route != ROUTE_OWN or self._closed:
+            return False
+        self._tick_handler = handler
+        self._subscribe(self._sub_filters, want_ticks=True)
+        return True
+
     def _follow_state(self, msg: can.Message) -> None:
         ident = msg.arbitration_id
         crtl = msg.data[1] if len(msg.data) > 1 else 0
@@ -720,7 +745,17 @@ class HilBus(can.BusABC):
                 self._state = can.BusState.ACTIVE
 
     def _on_event(self, ev: BusEvent) -> None:
-        if ev.event is EventKind.TIME:
+        if ev.event is EventKind.TICK:
+            if self._tick_handler is not None:
+                with self._rx_lock:  # in bus order, behind the deliveries before it
+                    was_empty = not self._rx_queue
+                    self._rx_queue.append((None, ev.bus_time_ns))
+                    if was_empty and not self._closed:
+                        os.write(self._wfd, b"\x01")
+                if self._rx_waiters:
+                    with self._time_cond:
+                        self._time_cond.notify_all()
+        elif ev.event is EventKind.TIME:
             with self._time_cond:
                 self._time_event_ns = max(self._time_event_ns, ev.bus_time_ns)
                 self.bus_time_ns = max(self.bus_time_ns, ev.bus_time_ns)
@@ -744,11 +779,11 @@ class HilBus(can.BusABC):
                 self._refused = True
                 self._attached.set()
 
-    def _enqueue(self, msgs: list[tuple[can.Message, int]]) -> None:
+    def _enqueue(self, msgs: Sequence[tuple[can.Message | None, int]]) -> None:
         with self._rx_lock:
             self._enqueue_locked(msgs)
 
-    def _enqueue_locked(self, msgs: list[tuple[can.Message, int]]) -> None:
+    def _enqueue_locked(self, msgs: Sequence[tuple[can.Message | None, int]]) -> None:
         q = self._rx_queue
         room = self._rx_limit - len(q)
         if room < len(msgs):
@@ -786,20 +821,29 @@ class HilBus(can.BusABC):
         deadline = None if timeout is None else time.monotonic() + timeout
         polled = False
         while True:
+            tick = None
             with self._rx_lock:
                 q = self._rx_queue
                 if q:
                     msg, t_end = q.popleft()
-                    self._consumed_t_end = t_end
-                    self._app_waiting = False
-                    self._in_reaction = True
                     if not q:
                         with contextlib.suppress(OSError):  # EAGAIN; EBADF once closed
                             os.read(self._rfd, 64)
-                    return msg, True  # filters were applied on arrival
-                # Nothing queued: the app waits here, so in lockstep it is caught up.
-                self._app_waiting = True
-                self._report_idle_locked()
+                    if msg is not None:
+                        self._consumed_t_end = t_end
+                        self._app_waiting = False
+                        self._in_reaction = True
+                        return msg, True  # filters were applied on arrival
+                    tick = t_end
+                else:
+                    # Nothing queued: the app waits here, so in lockstep it is caught up.
+                    self._app_waiting = True
+                    self._report_idle_locked()
+            if tick is not None:
+                handler = self._tick_handler
+                if handler is not None:
+                    handler(tick)  # on the app's thread, every earlier delivery taken
+                continue
             if self._closed:
                 raise VcanOperationError(f"bus {self.channel} (node {self.node}) is shut down")
             wait = None if deadline is None else deadline - time.monotonic()

@@ -59,7 +59,10 @@ takes the bus's one ``rx`` stream, every delivery of the wire. A node on the ``o
 (:data:`ROUTE_OWN`) tells the arbiter its acceptance filters and whether it wants its own
 echo (``Subscribe``, kind 7, on its ``tx`` key) and gets, on its own key, only the
 deliveries it would keep, the events addressed to it and, if it asks, the lockstep
-``TIME`` events. The wire order is the same for everyone: each node's stream is a
+``TIME`` events and the world's ticks (``TICK`` events: the arbiter relays each
+``ClockTick`` it takes once every delivery before the tick's time has been sent, so a
+device that sends on the world's frames gets them in bus order, on its link, instead of
+from zenoh). The wire order is the same for everyone: each node's stream is a
 subsequence of the wire's. A node the arbiter sends nothing is not woken, and in lockstep
 the arbiter waits for the answers of the nodes it delivered to only.
 
@@ -190,6 +193,7 @@ _FILTER = struct.Struct("<IIB")  # can_id, can_mask, extended (0 no, 1 yes, 2 ei
 _PART = struct.Struct("<H")  # bundle: length of the next message
 SUB_RECEIVE_OWN = 0x01
 SUB_WANT_TIME = 0x02
+SUB_WANT_TICKS = 0x04
 
 
 # -- keys -----------------------------------------------------------------------------------
@@ -504,20 +508,23 @@ class Subscribe:
     """"Own" route: what this node takes from the wire (node → arbiter, on its tx key).
 
     ``filters`` None: every frame. Error frames always pass, as SocketCAN's error mask
-    lets them. ``want_time``: also send me the lockstep ``TIME`` events.
+    lets them. ``want_time``: also send me the lockstep ``TIME`` events; ``want_ticks``:
+    and the world's ticks as ``TICK`` events (lockstep).
     """
 
     KIND: ClassVar[int] = KIND_SUBSCRIBE
     filters: tuple[CanFilter, ...] | None = None
     receive_own: bool = False
     want_time: bool = False
+    want_ticks: bool = False
 
     def pack(self) -> bytes:
         """Encode: ``u8 kind (7), u8 version, u8 flags, u16 count``, then per filter
         ``u32 can_id, u32 can_mask, u8 extended``."""
         filters = self.filters or ()
-        flags = (SUB_RECEIVE_OWN if self.receive_own else 0) | (
-            SUB_WANT_TIME if self.want_time else 0)
+        flags = ((SUB_RECEIVE_OWN if self.receive_own else 0)
+                 | (SUB_WANT_TIME if self.want_time else 0)
+                 | (SUB_WANT_TICKS if self.want_ticks else 0))
         return _SUBSCRIBE.pack(KIND_SUBSCRIBE, SCHEMA_VERSION, flags, len(filters)) + b"".join(
             _FILTER.pack(*f) for f in filters)
 
@@ -537,7 +544,8 @@ class Subscribe:
                         for i in range(count))
         if any(ext > 2 for _, _, ext in filters):
             raise WireFormatError("Subscribe filter has an unknown extended value")
-        return cls(filters or None, bool(flags & SUB_RECEIVE_OWN), bool(flags & SUB_WANT_TIME))
+        return cls(filters or None, bool(flags & SUB_RECEIVE_OWN), bool(flags & SUB_WANT_TIME),
+                   bool(flags & SUB_WANT_TICKS))
 
 
 def pack_bundle(messages: Sequence[bytes]) -> bytes:
@@ -720,6 +728,7 @@ class EventKind(enum.IntEnum):
     REFUSED = 3  # a second process claimed a node name in use; detail = its session id
     TIME = 4  # lockstep: bus time reached bus_time_ns; every delivery up to it was sent
     BARRIER = 5  # the node's Barrier (token in detail) was reached: earlier tx all taken
+    TICK = 6  # lockstep: the world's frame at bus_time_ns began; every delivery before it sent
 
 
 class Mode(enum.IntEnum):
