@@ -357,6 +357,24 @@ def test_the_worlds_ticks_come_relayed_in_bus_order_each_once(
     assert stats["ticks_relayed"] == len(frame_ticks)
 
 
+def test_the_arbiter_keeps_the_latest_ticks_and_counts_those_it_forgot() -> None:
+    from hil.vcan.arbiter import TICKS_KEPT, _Clock
+    from hil.vcan.wire import Mode
+
+    clock = _Clock(Mode.LOCKSTEP)
+    for t in range(0, 50, 5):
+        assert clock.on_tick(t)
+    assert not clock.on_tick(3), "backwards: refused"
+    assert clock.ticks_from(0, 12) == ([0, 5, 10], 3, 0)  # up to the wire's time only
+    assert clock.ticks_from(3, 10**9) == ([15, 20, 25, 30, 35, 40, 45], 10, 0)
+    assert clock.ticks_from(10, 10**9) == ([], 10, 0)
+    for t in range(50, 5 * (TICKS_KEPT + 20), 5):
+        clock.on_tick(t)
+    # A bus still at the 4th tick: the 17 after it that fell out of the window are lost.
+    got, nxt, lost = clock.ticks_from(3, 10**18)
+    assert (len(got), nxt, lost, got[0]) == (TICKS_KEPT, TICKS_KEPT + 20, 17, 100)
+
+
 def test_a_realtime_bus_relays_no_ticks(
     arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any]
 ) -> None:

@@ -72,6 +72,7 @@ It exits with status 0 on SIGTERM or SIGINT.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import os
 import signal
@@ -246,6 +247,7 @@ class _Clock:
         # wire has delivered everything before it, which may be a few ticks later when the
         # world runs ahead (a world with no actuator to wait for).
         self.recent: deque[int] = deque(maxlen=TICKS_KEPT)
+        self.kept = 0  # ticks ever put in recent
 
     def wall_ns(self) -> int:
         """Realtime bus time: monotonic ns since the arbiter started."""
@@ -261,20 +263,20 @@ class _Clock:
             self.ticks += 1
             if not self.recent or sim_time_ns > self.recent[-1]:
                 self.recent.append(sim_time_ns)
+                self.kept += 1
             return True
 
-    def ticks_between(self, after_ns: int, upto_ns: int) -> list[int]:
-        """The ticks taken at times in (``after_ns``, ``upto_ns``], in order (of the last
-        :data:`TICKS_KEPT`)."""
-        out: list[int] = []
+    def ticks_from(self, index: int, upto_ns: int) -> tuple[list[int], int, int]:
+        """The ticks from the ``index``-th taken (0: the first) at times up to ``upto_ns``,
+        in order; the index after them; and how many from ``index`` on were forgotten (only
+        the last :data:`TICKS_KEPT` are kept)."""
         with self._lock:
-            for t in reversed(self.recent):
-                if t <= after_ns:
-                    break
-                if t <= upto_ns:
-                    out.append(t)
-        out.reverse()
-        return out
+            recent = self.recent
+            first = self.kept - len(recent)  # the index of recent[0]
+            lost = max(0, first - index)
+            newer = list(itertools.islice(reversed(recent), self.kept - max(index, first)))
+        out = [t for t in reversed(newer) if t <= upto_ns]  # ascending: a prefix
+        return out, max(index, first) + len(out), lost
 
 
 @dataclass
@@ -385,6 +387,8 @@ class _Bus:
         self.last_time_ns = -1  # lockstep: the last TIME event's bus time
         self.last_tick_ns = -1  # lockstep: the last world tick relayed (TICK events)
         self.ticks_relayed = 0
+        self.ticks_not_relayed = 0  # forgotten before the wire got to them (TICKS_KEPT)
+        self._tick_index = 0  # the index of the next of the clock's ticks to relay
         self.log_items: list[BusEvent | list[Delivery]] = []  # lockstep: not yet published
         self.log_deliveries = 0
         self.missed_barriers = 0
@@ -1040,7 +1044,12 @@ class _Bus:
                 if clock.tick_ns > self.last_tick_ns and self.last_time_ns > self.last_tick_ns:
                     # The world's ticks whose time the wire has reached: relayed to the nodes
                     # that asked, behind every delivery before them.
-                    ticks = clock.ticks_between(self.last_tick_ns, self.last_time_ns)
+                    ticks, self._tick_index, lost = clock.ticks_from(self._tick_index,
+                                                                     self.last_time_ns)
+                    if lost:  # the wire fell more than TICKS_KEPT ticks behind the world
+                        self.ticks_not_relayed += lost
+                        log.warning("%s: %d world ticks were not relayed (the bus fell more "
+                                    "than %d ticks behind)", self.channel, lost, TICKS_KEPT)
                     if ticks:
                         self.last_tick_ns = ticks[-1]
                         self.ticks_relayed += len(ticks)
@@ -1087,6 +1096,7 @@ class _Bus:
                 "ticks": self.clock.ticks,
                 "ticks_rejected": self.clock.ticks_rejected,
                 "ticks_relayed": self.ticks_relayed,
+                "ticks_not_relayed": self.ticks_not_relayed,
                 "frames_delivered": s.frames_delivered,
                 "frames_dropped": s.frames_dropped,
                 "deliveries_published": self.deliveries_published,
