@@ -637,7 +637,8 @@ def _loop_scenario(n_sails: int, duration_s: float, devices: str = "basic") -> s
 
 
 def _cpu_by_stage(cpu_s: dict[str, float]) -> dict[str, float]:
-    """A run's per-process CPU seconds grouped by what the processes are."""
+    """A run's per-process CPU seconds (or any per-process figure) grouped by what the
+    processes are."""
     out: dict[str, float] = {}
     for name, sec in cpu_s.items():
         kind = name.rsplit("-", 1)[-1] if "-" in name else name
@@ -710,9 +711,9 @@ def loop_figures(n_sails: int, duration_s: float, workdir: Path,
     machine: list[tuple[int, int]] = []
 
     class MeasuredRun(Run):
-        def _cpu_now(self) -> dict[str, float]:
+        def _sched_now(self) -> dict[str, tuple[float, float, int]]:
             machine.append(_machine_cpu())  # at the run's start and at its end
-            return super()._cpu_now()
+            return super()._sched_now()
 
     name = f"loop{n_sails}" + ("" if devices == "basic" else f"-{devices}")
     path = workdir / f"{name}.toml"
@@ -728,6 +729,8 @@ def loop_figures(n_sails: int, duration_s: float, workdir: Path,
     frames = max(1, s["frames"])
     wall = s["wall_seconds"]
     cpu = _cpu_by_stage(s.get("cpu_seconds", {}))
+    cpu_wait = _cpu_by_stage(s.get("cpu_wait_seconds", {}))
+    slices = _cpu_by_stage({k: float(v) for k, v in s.get("scheduled_in", {}).items()})
     ours_s = sum(cpu.values())
     busy = 0.0
     if len(machine) >= 2:
@@ -749,6 +752,11 @@ def loop_figures(n_sails: int, duration_s: float, workdir: Path,
         "missed_deadlines": s["missed_deadlines"],
         "wall_ms_per_frame": 1e3 * wall / frames,
         "cpu_ms_per_frame": {k: 1e3 * v / frames for k, v in cpu.items()},
+        # Per sail and frame: the scheduler's view, steadier than the wall clock on a
+        # shared host (how often each kind of process was put on a CPU, how long it
+        # waited for one).
+        "scheduled_in_per_sail_frame": {k: v / frames / n_sails for k, v in slices.items()},
+        "cpu_wait_ms_per_frame": {k: 1e3 * v / frames for k, v in cpu_wait.items()},
         "cpu_cores_used": ours_s / wall,
         "machine_busy": busy,  # share of all CPUs busy during the run (everything)
         "others_busy": max(0.0, busy - ours_s / (wall * cores)),
@@ -792,8 +800,17 @@ def _loop_bench(args: argparse.Namespace) -> int:
         print(f"        CPU per frame while running ({r['cpu_cores_used']:.2f} of "
               f"{os.cpu_count()} cores; others on the machine used "
               f"{r['others_busy']:.0%} of it):")
+        slices = r.get("scheduled_in_per_sail_frame", {})
+        waits = r.get("cpu_wait_ms_per_frame", {})
+        print(f"        {'CPU':>8s}     {'on-CPU':>6s}  {'waiting':>8s}   (per frame; on-CPU: "
+              "times put on a CPU per sail, wake-ups and preemptions; waiting: ready, no CPU "
+              "free)")
         for stage, ms in sorted(r["cpu_ms_per_frame"].items(), key=lambda kv: -kv[1]):
-            print(f"        {ms:8.3f} ms  {stage}")
+            print(f"        {ms:8.3f} ms  {slices.get(stage, 0.0):6.1f}  "
+                  f"{waits.get(stage, 0.0):6.3f} ms  {stage}")
+        if slices:
+            print(f"        {sum(slices.values()):19.1f}  {sum(waits.values()):6.3f} ms  "
+                  "all processes")
         for stage, ms in r["stage_ms_per_frame"].items():
             print(f"        {ms:8.3f} ms  wall: {stage}")
         ip = r["in_process"]

@@ -274,13 +274,15 @@ class Launcher:
                 self.arbiter.wait()
 
 
-def process_cpu_s(pid: int) -> float | None:
-    """CPU seconds a running process has used so far, all its threads (Linux; else None).
+def process_schedstat(pid: int) -> tuple[float, float, int] | None:
+    """What the scheduler says of a running process so far, summed over its live threads: CPU
+    seconds, seconds it was ready to run but waited for a CPU, and how many times a thread
+    of it was put on a CPU (each wake-up once, each preemption once more). Linux; else None.
 
     From ``/proc/<pid>/task/*/schedstat`` (nanoseconds), not the 10-ms ticks of
     ``/proc/<pid>/stat``: a bench process uses a few ms a second.
     """
-    total = 0
+    cpu = wait = slices = 0
     try:
         tasks = os.listdir(f"/proc/{pid}/task")
     except OSError:
@@ -288,10 +290,17 @@ def process_cpu_s(pid: int) -> float | None:
     for t in tasks:
         try:
             with open(f"/proc/{pid}/task/{t}/schedstat") as f:
-                total += int(f.read().split()[0])
-        except (OSError, ValueError, IndexError):
+                a, b, c = f.read().split()[:3]
+            cpu, wait, slices = cpu + int(a), wait + int(b), slices + int(c)
+        except (OSError, ValueError):
             continue  # a thread that ended meanwhile
-    return total / 1e9
+    return cpu / 1e9, wait / 1e9, slices
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """CPU seconds a running process has used so far, all its threads (Linux; else None)."""
+    got = process_schedstat(pid)
+    return None if got is None else got[0]
 
 
 class ErrorStats:
@@ -606,8 +615,10 @@ class Run(Launcher):
         self.bus_stats: dict[str, dict[str, Any]] = {}
         self.pending_estimates: dict[int, list[tuple[str, dict[str, Any]]]] = {}
         self.bus_time_ns: dict[str, int] = {}
-        self._cpu_start: dict[str, float] = {}
+        self._sched_start: dict[str, tuple[float, float, int]] = {}
         self.cpu_seconds: dict[str, float] = {}  # per process, while the run ran
+        self.cpu_wait_seconds: dict[str, float] = {}  # ready to run, no CPU free
+        self.scheduled_in: dict[str, int] = {}  # times put on a CPU (wake-ups, preemptions)
         self._drained = threading.Condition()
         self._match_lock = threading.Lock()  # truth and bus frames come on different threads
         # Real time: the buses run on the wall clock. The arbiter's clock origin and, per
@@ -1241,7 +1252,7 @@ class Run(Launcher):
                 session.put(key(self.run_id, "ctl", "start"), b"",
                             congestion_control=zenoh.CongestionControl.BLOCK)
                 self.run_wall_start = time.monotonic()
-                self._cpu_start = self._cpu_now()
+                self._sched_start = self._sched_now()
                 self.events("run_start", sim_time_ns=0,
                             startup_s=round(self.run_wall_start - self.wall_start, 3))
                 while True:
@@ -1284,9 +1295,11 @@ class Run(Launcher):
                 if self.outcome == "finished" and self.sc.data["run"]["time_mode"] == "lockstep":
                     self._await_buses_drained(duration_ns)
                 self.wall_end = time.monotonic()
-                cpu = self._cpu_now()
-                self.cpu_seconds = {name: cpu[name] - t0 for name, t0 in self._cpu_start.items()
-                                    if name in cpu}
+                sched = self._sched_now()
+                both = [n for n in self._sched_start if n in sched]
+                self.cpu_seconds = {n: sched[n][0] - self._sched_start[n][0] for n in both}
+                self.cpu_wait_seconds = {n: sched[n][1] - self._sched_start[n][1] for n in both}
+                self.scheduled_in = {n: sched[n][2] - self._sched_start[n][2] for n in both}
                 self._collect_bus_stats(session)
                 with self._fault_lock:
                     self.session = None
@@ -1372,11 +1385,11 @@ class Run(Launcher):
         pids["launcher"] = os.getpid()
         return pids
 
-    def _cpu_now(self) -> dict[str, float]:
-        """CPU seconds used so far by every process of the run, the launcher included."""
+    def _sched_now(self) -> dict[str, tuple[float, float, int]]:
+        """:func:`process_schedstat` of every process of the run, the launcher included."""
         out = {}
         for name, pid in self._pids().items():
-            s = process_cpu_s(pid)
+            s = process_schedstat(pid)
             if s is not None:
                 out[name] = s
         return out
@@ -1463,6 +1476,8 @@ class Run(Launcher):
             # CPU each process used from the start of the run to its end (startup left out;
             # "arbiter" hosts the buses and the zenoh router, "launcher" records).
             "cpu_seconds": dict(self.cpu_seconds),
+            "cpu_wait_seconds": dict(self.cpu_wait_seconds),
+            "scheduled_in": dict(self.scheduled_in),
             # resident memory per process (KiB), sampled into memory.csv as the run ran
             "memory": self.memory,
             # refused by the processes, and by the bench's own recorder

@@ -5,6 +5,7 @@ reference."""
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +76,38 @@ def test_the_all_devices_loop_runs_every_device_process(tmp_path: Path) -> None:
     for label in ("device: LED array", "device: stereo camera rig", "device: shutter bank",
                   "device: sun sensor", "device: attitude actuator", "device: sail clock"):
         assert r["cpu_ms_per_frame"][label] > 0.0, label
+        # every device wakes at least once a frame: the world's tick or its images
+        assert r["scheduled_in_per_sail_frame"][label] >= 1.0, label
+        assert r["cpu_wait_ms_per_frame"][label] >= 0.0, label
     assert r["realtime_factor"] > 0.0
+
+
+def test_the_scheduler_counts_a_process_s_wake_ups_and_its_cpu() -> None:
+    import threading
+
+    from hil.launcher import process_schedstat
+
+    before = process_schedstat(os.getpid())
+    assert before is not None
+    woke, done = threading.Event(), threading.Event()
+
+    def waker() -> None:  # sleeps and wakes 50 times, then lives on until measured
+        for _ in range(50):
+            done.wait(0.001)
+        woke.set()
+        done.wait()
+
+    t = threading.Thread(target=waker)
+    t.start()
+    woke.wait()
+    after = process_schedstat(os.getpid())  # (a thread that has ended no longer counts)
+    done.set()
+    t.join()
+    assert after is not None
+    cpu, wait, slices = (a - b for a, b in zip(after, before, strict=True))
+    assert cpu > 0.0 and wait >= 0.0
+    assert slices >= 50, "each wake-up puts the thread on a CPU once"
+    assert process_schedstat(2**22 + 7) is None  # no such process
 
 
 @pytest.mark.system
