@@ -297,11 +297,6 @@ def process_schedstat(pid: int) -> tuple[float, float, int] | None:
     return cpu / 1e9, wait / 1e9, slices
 
 
-def process_cpu_s(pid: int) -> float | None:
-    """CPU seconds a running process has used so far, all its threads (Linux; else None)."""
-    got = process_schedstat(pid)
-    return None if got is None else got[0]
-
 
 class ErrorStats:
     """Count, mean, rms and largest magnitude of a stream of errors, in constant memory."""
