@@ -269,21 +269,11 @@ def test_shutdown_twice_is_harmless(transport: Transport) -> None:
 
 
 @pytest.fixture
-def hil_bus(shared_arbiter: ArbiterProcess) -> Iterator[Callable[..., can.BusABC]]:
+def hil_bus(shared_arbiter: ArbiterProcess,
+            bus_on: Callable[..., can.BusABC]) -> Callable[..., can.BusABC]:
+    """Buses on a fresh channel of the shared arbiter (shut down by ``bus_on``)."""
     channel = shared_arbiter.take_channel()
-    buses: list[can.BusABC] = []
-
-    def open_bus(**kw: Any) -> can.BusABC:
-        bus = can.Bus(interface="hil", channel=channel, endpoint=shared_arbiter.endpoint,
-                      run=shared_arbiter.run, **kw)
-        buses.append(bus)
-        return bus
-
-    try:
-        yield open_bus
-    finally:
-        for b in buses:
-            b.shutdown()
+    return lambda **kw: bus_on(shared_arbiter, channel, **kw)
 
 
 @pytest.mark.parametrize(

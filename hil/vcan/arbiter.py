@@ -34,8 +34,9 @@ Bus time, integer ns, comes from one of two clocks:
     sent nothing owes no answer; deliveries nobody takes are run through in the same
     round); a node that does not answer within ``barrier_deadline_s`` is counted as a
     missed barrier and passed over. When nothing is left to deliver up to the frame's end
-    it publishes a ``TIME`` event. Same inputs, same bits. The round runs on zenoh's thread
-    that brings the last answer (no hand-over to another thread on the way). Nodes that
+    it publishes a ``TIME`` event. Same inputs, same bits. The round runs on the thread
+    that brings the last answer, zenoh's or the local links' hub's (no hand-over to another
+    thread on the way). Nodes that
     ask (``Subscribe.want_ticks``) also get each world tick as a ``TICK`` event, sent once
     the wire has delivered everything before the tick's time: a device that sends on the
     world's frames (the clock, the actuator) takes them in bus order from its link, one

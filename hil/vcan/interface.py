@@ -748,13 +748,7 @@ class HilBus(can.BusABC):
         if ev.event is EventKind.TICK:
             if self._tick_handler is not None:
                 with self._rx_lock:  # in bus order, behind the deliveries before it
-                    was_empty = not self._rx_queue
-                    self._rx_queue.append((None, ev.bus_time_ns))
-                    if was_empty and not self._closed:
-                        os.write(self._wfd, b"\x01")
-                if self._rx_waiters:
-                    with self._time_cond:
-                        self._time_cond.notify_all()
+                    self._enqueue_locked([(None, ev.bus_time_ns)], keep=True)
         elif ev.event is EventKind.TIME:
             with self._time_cond:
                 self._time_event_ns = max(self._time_event_ns, ev.bus_time_ns)
@@ -783,10 +777,13 @@ class HilBus(can.BusABC):
         with self._rx_lock:
             self._enqueue_locked(msgs)
 
-    def _enqueue_locked(self, msgs: Sequence[tuple[can.Message | None, int]]) -> None:
+    def _enqueue_locked(self, msgs: Sequence[tuple[can.Message | None, int]],
+                        keep: bool = False) -> None:
+        """Queue for recv(); past the queue's limit frames are dropped and counted, unless
+        ``keep`` (a tick mark: never lost)."""
         q = self._rx_queue
         room = self._rx_limit - len(q)
-        if room < len(msgs):
+        if room < len(msgs) and not keep:
             self.rx_dropped += len(msgs) - max(room, 0)
             msgs = msgs[: max(room, 0)]
             if not msgs:
