@@ -108,7 +108,12 @@ class ActuatorDevice(DeviceNode):
         ends there brought no command, its turning is NONE — reported once, as for a
         command (None if it was already)."""
         frame = end_ns // self.frame_ns - 1
-        if frame < 0 or (self.reported_frame is not None and self.reported_frame >= frame):
+        if frame < 0 or self.answered(end_ns):
             return None
         self.reported_frame = frame
         return frame * self.frame_ns, 0, 0.0
+
+    def answered(self, end_ns: int) -> bool:
+        """Whether the turning of the frame that ends at ``end_ns`` is reported already."""
+        frame = end_ns // self.frame_ns - 1
+        return self.reported_frame is not None and self.reported_frame >= frame

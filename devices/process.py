@@ -32,9 +32,11 @@ always in the picture, whatever the processes' timing.
 
 The actuator answers the world once per frame: when the frame's turning command comes, or,
 on a lockstep bench bus, when the bus has delivered everything up to the frame's end
-without one (a ``TIME`` event, ``wait_bus_time_or_rx``): then NONE. A flight software that is
-dead, stopped or bus-off costs the world no wall-clock deadline, and the frame's outcome
-follows from the bus alone.
+without one (a ``TIME`` event, ``wait_bus_time_or_rx``): then NONE. Once the command has
+come it stops waiting for the frame's end (``bus.forget_bus_time``), and the arbiter,
+which sends a node the ``TIME`` events it waits for only, does not wake it there. A flight
+software that is dead, stopped or bus-off costs the world no wall-clock deadline, and the
+frame's outcome follows from the bus alone.
 """
 
 from __future__ import annotations
@@ -335,6 +337,12 @@ class DeviceProcess:
                 if act is not None:
                     self.publish_actuation(*self.faults.actuation(act))
 
+    def answered(self, end_ns: int) -> bool:
+        """Actuator: whether the frame that ends at ``end_ns`` has had its turning reported
+        to the world (its command came), so its end need not be waited for."""
+        logic = self.logic
+        return isinstance(logic, ActuatorDevice) and logic.answered(end_ns)
+
     def catch_up(self, t_ns: int, limit_s: float = CATCH_UP_LIMIT_S) -> None:
         """Take every frame a lockstep bus delivers before ``t_ns`` (other buses: none)."""
         wait = getattr(self.bus, "wait_bus_time", None)
@@ -550,6 +558,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         watch = (kind == "actuator" and dev.lockstep and wait_bus_time is not None
                  and wait_either is not None)
         frame_ends: queue.SimpleQueue[int] = queue.SimpleQueue()
+        forget_bus_time = getattr(bus, "forget_bus_time", None)
 
         def on_world_tick(t: int, from_bus: bool) -> None:
             # From the world on zenoh's thread, or relayed by the lockstep bus from recv()
@@ -679,10 +688,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             if msg is not None:
                 if not msg.is_error_frame:
                     dev.on_frame(msg)
+                    if pending_end is not None and dev.answered(pending_end):
+                        # The frame's command came: the world has its turning, and the
+                        # bus need not wake us at the frame's end (the word goes with
+                        # our Idle).
+                        pending_end = None
+                        if forget_bus_time is not None:
+                            forget_bus_time()
                 continue
             if watch and pending_end is None:
                 with contextlib.suppress(queue.Empty):
                     pending_end = frame_ends.get_nowait()
+                if pending_end is not None and dev.answered(pending_end):
+                    pending_end = None
+                    continue
             if pending_end is not None:
                 assert wait_either is not None
                 # Woken by the frames on the way to the frame's end or by its TIME event

@@ -110,10 +110,14 @@ def test_actuator_acks_the_command_of_the_frame_not_the_later_ones() -> None:
 def test_actuator_says_none_for_a_frame_that_ends_without_a_command() -> None:
     act, codec = ActuatorDevice(CLOCK), fsw_codec()
     act.on_tick(0, NS)
+    assert not act.answered(NS)
     _, a = act.on_frame(turn_cmd(codec, 1), 10_000_000)
+    assert act.answered(NS), "its process need not wait for the frame's end"
     assert a == (0, 1, 0.5) and act.on_frame_end(NS) is None  # frame 0 was answered
     act.on_tick(NS, NS)
+    assert not act.answered(2 * NS)
     assert act.on_frame_end(2 * NS) == (NS, 0, 0.0)  # frame 1: no command came
+    assert act.answered(2 * NS)
     assert act.on_frame_end(2 * NS) is None  # once
     _, b = act.on_frame(turn_cmd(codec, 2), 2 * NS + 10_000_000)
     assert b == (2 * NS, 2, 0.5) and act.executed == 2  # frames 0 and 2 turned, 1 did not

@@ -357,6 +357,56 @@ def test_the_worlds_ticks_come_relayed_in_bus_order_each_once(
     assert stats["ticks_relayed"] == len(frame_ticks)
 
 
+@TRANSPORTS
+def test_a_node_is_sent_the_time_events_it_waits_for_and_no_others(
+    arbiter_factory: Callable[..., ArbiterProcess], bus_on: Callable[..., Any], transport: str,
+    monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A TIME event wakes a node: it gets one only for a bus time it waits for (asked when
+    # it starts to wait), at once if the bus is there already, and none once it says it
+    # no longer waits (the actuator, once its frame's command came).
+    from hil.vcan.wire import BusEvent, EventKind
+
+    arb = arbiter_factory(["sail0"], mode="lockstep", extra=["--frame-ms", "1"])
+    dev = bus_on(arb, node="dev", transport=transport,
+                 can_filters=[{"can_id": 0x100, "can_mask": 0x7FF}])
+    # On the bus's one stream (the "all" route), every TIME event: where the bus is.
+    watcher = bus_on(arb, node="watcher", transport=transport, receive_own_messages=True)
+    times: list[int] = []
+    on_event = dev._on_event
+
+    def counting(ev: BusEvent) -> None:
+        if ev.event is EventKind.TIME:
+            times.append(ev.bus_time_ns)
+        on_event(ev)
+
+    monkeypatch.setattr(dev, "_on_event", counting)
+    session = arb.session()
+    ticked: list[int] = []
+
+    def world_to(last_ms: int) -> None:
+        for k in range(len(ticked), last_ms + 1):
+            session.put(clock_key(arb.run), ClockTick(k * 1_000_000).pack())
+            ticked.append(k)
+        assert watcher.wait_bus_time((last_ms + 1) * 1_000_000, timeout=GUARD_S)
+        dev.barrier()  # and every event sent to dev before now has come
+
+    assert not dev.wait_bus_time(1_000_000, timeout=0)  # asks
+    world_to(0)
+    assert dev.wait_bus_time(1_000_000, timeout=GUARD_S)
+    assert times == [1_000_000]
+    world_to(5)  # five more frames, nobody waiting
+    assert times == [1_000_000], "no TIME event for a node that waits for none"
+    assert dev.wait_bus_time(3_000_000, timeout=GUARD_S), "asked late: answered at once"
+    assert times == [1_000_000, 6_000_000]
+    assert not dev.wait_bus_time(9_000_000, timeout=0)  # a poll asks too…
+    dev.forget_bus_time()  # …and this takes it back (with the next message: an Idle)
+    assert dev.recv(timeout=0) is None
+    world_to(11)
+    assert times == [1_000_000, 6_000_000], "no TIME event for a wait given up"
+    assert dev.wait_bus_time(12_000_000, timeout=GUARD_S) and times[-1] == 12_000_000
+
+
 def test_the_arbiter_keeps_the_latest_ticks_and_counts_those_it_forgot() -> None:
     from hil.vcan.arbiter import TICKS_KEPT, _Clock
     from hil.vcan.wire import Mode

@@ -22,3 +22,18 @@ def test_a_pause_notice_round_trips_under_the_runs_bus_key() -> None:
 def test_a_malformed_pause_notice_is_refused_with_a_reason(payload: bytes) -> None:
     with pytest.raises(WireFormatError, match="pause notice"):
         unpack_pause(payload)
+
+
+def test_a_wait_for_bus_time_and_the_time_on_request_flag_round_trip() -> None:
+    from hil.vcan.wire import NEVER_NS, Subscribe, WantTime
+
+    for t in (0, 1_000_000, NEVER_NS):
+        assert WantTime.unpack(WantTime(t).pack()) == WantTime(t)
+    sub = Subscribe(((0x100, 0x7FF, 0),), False, want_time=True, time_on_request=True)
+    assert Subscribe.unpack(sub.pack()) == sub
+    assert not Subscribe.unpack(Subscribe(want_time=True).pack()).time_on_request
+    for bad in (b"", WantTime(5).pack()[:-1], WantTime(5).pack() + b"\x00",
+                b"\x06" + WantTime(5).pack()[1:]):
+        with pytest.raises(WireFormatError, match="WantTime"):
+            WantTime.unpack(bad)
+

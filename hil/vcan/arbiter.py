@@ -34,7 +34,10 @@ Bus time, integer ns, comes from one of two clocks:
     sent nothing owes no answer; deliveries nobody takes are run through in the same
     round); a node that does not answer within ``barrier_deadline_s`` is counted as a
     missed barrier and passed over. When nothing is left to deliver up to the frame's end
-    it publishes a ``TIME`` event. Same inputs, same bits. The round runs on the thread
+    it publishes a ``TIME`` event: to every node that wants them, or, for a node that asks
+    only when it waits (``Subscribe.time_on_request``), once the bus reaches the time it
+    asked for (``WantTime``), so a node that waits for no bus time is not woken by them.
+    Same inputs, same bits. The round runs on the thread
     that brings the last answer, zenoh's or the local links' hub's (no hand-over to another
     thread on the way). Nodes that
     ask (``Subscribe.want_ticks``) also get each world tick as a ``TICK`` event, sent once
@@ -107,6 +110,7 @@ from hil.vcan.wire import (
     KIND_IDLE,
     KIND_SUBSCRIBE,
     KIND_TX_AT,
+    KIND_WANT_TIME,
     NEVER_NS,
     ROUTE_OWN,
     Barrier,
@@ -117,6 +121,7 @@ from hil.vcan.wire import (
     Mode,
     Subscribe,
     TxBatch,
+    WantTime,
     arbiter_token_key,
     fault_key,
     filters_match,
@@ -156,6 +161,7 @@ _TX_AT_KIND = bytes((KIND_TX_AT,))
 _IDLE_KIND = bytes((KIND_IDLE,))
 _SUBSCRIBE_KIND = bytes((KIND_SUBSCRIBE,))
 _BUNDLE_KIND = bytes((KIND_BUNDLE,))
+_WANT_TIME_KIND = bytes((KIND_WANT_TIME,))
 LOG_FLUSH_DELIVERIES = 4096  # lockstep: publish the log early if a frame brings this many
 LOG_PERIOD_NS = 20_000_000  # realtime: the log goes out at most this often (recorders only)
 _PR_SET_TIMERSLACK = 29  # linux/prctl.h
@@ -301,6 +307,8 @@ class _Route:
     receive_own: bool = True
     want_time: bool = False
     want_ticks: bool = False
+    time_on_request: bool = False  # TIME events only when asked (WantTime), one per ask
+    time_wanted_ns: int = NEVER_NS  # time_on_request: the bus time it waits for
     last_seq: int = -1  # seq of the last delivery it was sent: lockstep, it owes an Idle
     _takes: dict[tuple[int, bool], bool] = field(default_factory=dict)
 
@@ -323,7 +331,20 @@ class _Route:
         self.filters, self.receive_own = sub.filters, sub.receive_own
         self.want_time = self.want_time or sub.want_time
         self.want_ticks = self.want_ticks or sub.want_ticks
+        self.time_on_request = sub.time_on_request
         self._takes.clear()
+
+    def sends_time(self, t_ns: int) -> bool:
+        """Whether a ``TIME`` event of ``t_ns`` goes to this own-route node (marks an ask
+        answered)."""
+        if not (self.own and self.want_time):
+            return False
+        if not self.time_on_request:
+            return True
+        if t_ns < self.time_wanted_ns:
+            return False
+        self.time_wanted_ns = NEVER_NS
+        return True
 
 
 def run_wire(model: WireModel, safe: int, quantum_ns: int, out: list[Delivery],
@@ -714,6 +735,8 @@ class _Bus:
                 decoded.append((node, Barrier.unpack(payload)))
             elif head == _SUBSCRIBE_KIND:
                 decoded.append((node, Subscribe.unpack(payload)))
+            elif head == _WANT_TIME_KIND:
+                decoded.append((node, WantTime.unpack(payload)))
             else:
                 decoded.append((node, TxBatch.unpack(payload).frames))
 
@@ -748,9 +771,20 @@ class _Bus:
                     if r is not None and r.own:
                         had_time = r.want_time
                         r.subscribe(item)
-                        if r.want_time and not had_time and self.last_time_ns >= 0:
+                        if (r.want_time and not had_time and not r.time_on_request
+                                and self.last_time_ns >= 0):
                             # It asks now: tell it where the bus is (its stream is in
                             # order, so every earlier delivery is already on its way).
+                            self.events.append((r.key, BusEvent(
+                                EventKind.TIME, 0, "", self.last_time_ns,
+                                mode=Mode.LOCKSTEP)))
+                    continue
+                if isinstance(item, WantTime):
+                    r = self.attached.get(node)
+                    if r is not None and r.own and r.want_time:
+                        r.time_wanted_ns = item.bus_time_ns
+                        if self.last_time_ns >= 0 and r.sends_time(self.last_time_ns):
+                            # The bus is there already: say so at once.
                             self.events.append((r.key, BusEvent(
                                 EventKind.TIME, 0, "", self.last_time_ns,
                                 mode=Mode.LOCKSTEP)))
@@ -834,7 +868,7 @@ class _Bus:
             payload = ev.pack()
             if to_all:
                 plan.append((None, payload))
-            plan.extend((r.key, payload) for r in routes.values() if r.own and r.want_time)
+            plan.extend((r.key, payload) for r in routes.values() if r.sends_time(time_event_ns))
             self.log_items.append(ev)
         if ticks:
             keys = [r.key for r in routes.values() if r.own and r.want_ticks]

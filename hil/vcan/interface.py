@@ -121,6 +121,7 @@ from hil.vcan.wire import (
     Idle,
     Mode,
     Subscribe,
+    WantTime,
     arbiter_token_key,
     arbiter_token_wildcard,
     filters_from_python_can,
@@ -307,7 +308,8 @@ class HilBus(can.BusABC):
         self.bitrate_bps = 0
         self.data_bitrate_bps: int | None = None
         self.bus_time_ns = 0  # latest bus time seen (deliveries' t_end, lockstep TIME), ns
-        self._time_event_ns = -1  # latest lockstep TIME event
+        self._time_event_ns = -1  # latest lockstep TIME event (or TICK: as much)
+        self._time_asked_ns = -1  # the bus time of our last WantTime
         self._attached = threading.Event()
         self._barrier_lock = threading.Lock()
         self._barrier_token = 0
@@ -546,9 +548,10 @@ class HilBus(can.BusABC):
         if self._route != ROUTE_OWN or self._closed:
             return
         prev = self._subscribed
-        sub = Subscribe(filters, self._receive_own,
-                        want_time or (prev is not None and prev.want_time),
-                        want_ticks or (prev is not None and prev.want_ticks))
+        wants_time = want_time or (prev is not None and prev.want_time)
+        sub = Subscribe(filters, self._receive_own, wants_time,
+                        want_ticks or (prev is not None and prev.want_ticks),
+                        time_on_request=wants_time)
         if sub == prev:
             return
         self._subscribed = sub
@@ -749,6 +752,12 @@ class HilBus(can.BusABC):
             if self._tick_handler is not None:
                 with self._rx_lock:  # in bus order, behind the deliveries before it
                     self._enqueue_locked([(None, ev.bus_time_ns)], keep=True)
+            # Sent once every delivery up to its time is out: as good as a TIME event.
+            with self._time_cond:
+                if ev.bus_time_ns > self._time_event_ns:
+                    self._time_event_ns = ev.bus_time_ns
+                    self.bus_time_ns = max(self.bus_time_ns, ev.bus_time_ns)
+                    self._time_cond.notify_all()
         elif ev.event is EventKind.TIME:
             with self._time_cond:
                 self._time_event_ns = max(self._time_event_ns, ev.bus_time_ns)
@@ -978,9 +987,31 @@ class HilBus(can.BusABC):
         raise VcanOperationError(f"the arbiter of {self.channel} did not answer a stats query")
 
     def _want_time_events(self) -> None:
-        """A node on its own route gets TIME events only once it asks: from now on."""
+        """A node on its own route gets TIME events only once it asks: from now on, those
+        of the bus times it waits for (:meth:`_ask_time_locked`)."""
         if self._route == ROUTE_OWN and not (self._subscribed and self._subscribed.want_time):
             self._subscribe(self._sub_filters, want_time=True)
+
+    def _ask_time_locked(self, t_ns: int) -> bool:
+        """About to wait for bus time ``t_ns``: on the own route, ask the arbiter for its
+        TIME event (held: the caller sends it, with the Idle that follows if one does);
+        True if asked. Under ``_rx_lock``."""
+        if (self._route != ROUTE_OWN or self.mode is not Mode.LOCKSTEP
+                or self._time_event_ns >= t_ns or self._time_asked_ns == t_ns):
+            return False
+        self._time_asked_ns = t_ns
+        self._held.append(WantTime(t_ns).pack())
+        return True
+
+    def forget_bus_time(self) -> None:
+        """Lockstep: this node no longer waits for the bus time it last waited for (in
+        ``wait_bus_time…``), so the arbiter need not wake it with that ``TIME`` event. The
+        word goes with the node's next message (its ``Idle``, when it next waits). Other
+        python-can buses have no such method; callers use ``getattr``."""
+        with self._rx_lock:
+            if self._time_asked_ns > self._time_event_ns:
+                self._held.append(WantTime(NEVER_NS).pack())
+            self._time_asked_ns = -1
 
     def wait_bus_time(self, t_ns: int, timeout: float | None = None) -> bool:
         """Block until a lockstep ``TIME`` event says bus time reached ``t_ns``; True if so.
@@ -988,6 +1019,10 @@ class HilBus(can.BusABC):
         When it returns True, every delivery up to ``t_ns`` is already queued for ``recv``.
         """
         self._want_time_events()
+        if self._time_event_ns < t_ns:  # a poll (timeout 0) asks too: it will look again
+            with self._rx_lock:
+                if self._ask_time_locked(t_ns):
+                    self._flush_locked()
         if self._pull:
             return self._wait_pulling(lambda: self._time_event_ns >= t_ns, timeout)
         with self._time_cond:
@@ -1005,7 +1040,10 @@ class HilBus(can.BusABC):
         with self._rx_lock:
             if not self._rx_queue:
                 self._app_waiting = True
-                self._report_idle_locked()
+                asked = self._ask_time_locked(t_ns)
+                self._report_idle_locked()  # sends what is held (the ask) in lockstep
+                if asked:
+                    self._flush_locked()
         q = self._rx_queue
         if self._pull:
             self._wait_pulling(lambda: self._time_event_ns >= t_ns or bool(q) or self._closed,

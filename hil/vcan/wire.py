@@ -47,7 +47,8 @@ the token, everything the node sent before has been taken (and counted).
 Node → arbiter on the ``tx`` key: ``TxAt`` (kind 5) is one frame with the bus time at
 which it enters arbitration (:func:`pack_tx_at`; realtime: the bus time of the ``send()``
 call); lockstep only, ``Idle`` (kind 6) says the node has handled every delivery before a
-seq and what it promises (:class:`Idle`).
+seq and what it promises (:class:`Idle`), and ``WantTime`` (kind 9) asks for the ``TIME``
+event of a bus time (:class:`WantTime`).
 
 ``Bundle`` (kind 8, node → arbiter): ``u16 count``, then per message ``u16 length``
 and the message (a ``TxAt``, ``Idle``, ``Subscribe``…), taken in order as if sent one by
@@ -59,12 +60,13 @@ takes the bus's one ``rx`` stream, every delivery of the wire. A node on the ``o
 (:data:`ROUTE_OWN`) tells the arbiter its acceptance filters and whether it wants its own
 echo (``Subscribe``, kind 7, on its ``tx`` key) and gets, on its own key, only the
 deliveries it would keep, the events addressed to it and, if it asks, the lockstep
-``TIME`` events and the world's ticks (``TICK`` events: the arbiter relays each
-``ClockTick`` it takes once every delivery before the tick's time has been sent, so a
-device that sends on the world's frames gets them in bus order, on its link, instead of
-from zenoh). The wire order is the same for everyone: each node's stream is a
-subsequence of the wire's. A node the arbiter sends nothing is not woken, and in lockstep
-the arbiter waits for the answers of the nodes it delivered to only.
+``TIME`` events (every one, or those it asks for with ``WantTime``) and the world's ticks
+(``TICK`` events: the arbiter relays each ``ClockTick`` it takes once the wire has
+delivered everything up to the tick's time — so a ``TICK`` says as much as a ``TIME``
+event of its time — and a device that sends on the world's frames gets them in bus order,
+on its link, instead of from zenoh). The wire order is the same for everyone: each
+node's stream is a subsequence of the wire's. A node the arbiter sends nothing is not
+woken, and in lockstep the arbiter waits for the answers of the nodes it delivered to only.
 
 Flag bits (``FLAG_*``) are the same in both directions. The packers do not validate CAN
 rules (that is the wire model's job, so a bad frame gets a counted rejection, never an
@@ -104,6 +106,7 @@ __all__ = [
     "KIND_SUBSCRIBE",
     "KIND_TX",
     "KIND_TX_AT",
+    "KIND_WANT_TIME",
     "NEVER_NS",
     "ROUTES",
     "ROUTE_ALL",
@@ -119,6 +122,7 @@ __all__ = [
     "RxRecord",
     "Subscribe",
     "TxBatch",
+    "WantTime",
     "arbiter_token_key",
     "arbiter_token_wildcard",
     "fault_key",
@@ -162,6 +166,7 @@ KIND_TX_AT = 5  # lockstep: one frame with the bus time it is to enter arbitrati
 KIND_IDLE = 6  # lockstep: "I have handled every delivery before seq, and promise …"
 KIND_SUBSCRIBE = 7  # "own" route: what this node takes from the wire
 KIND_BUNDLE = 8  # several node → arbiter messages in one (lockstep: answers and Idle)
+KIND_WANT_TIME = 9  # lockstep, "own" route: "send me a TIME event once the bus reaches t"
 
 ROUTE_ALL = "all"  # the node reads the bus's rx stream (every delivery)
 ROUTE_OWN = "own"  # the node reads its own stream (what its filters pass)
@@ -189,11 +194,13 @@ _BARRIER = struct.Struct("<BBI")  # kind, version, token
 _TX_AT = struct.Struct("<BBqIBBB")  # kind, version, at_ns, arbitration_id, flags, dlc, len
 _IDLE = struct.Struct("<BBQq")  # kind, version, next_seq, promise_ns
 _SUBSCRIBE = struct.Struct("<BBBH")  # kind, version, flags, filter count
+_WANT_TIME = struct.Struct("<BBq")  # kind, version, bus_time_ns
 _FILTER = struct.Struct("<IIB")  # can_id, can_mask, extended (0 no, 1 yes, 2 either)
 _PART = struct.Struct("<H")  # bundle: length of the next message
 SUB_RECEIVE_OWN = 0x01
 SUB_WANT_TIME = 0x02
 SUB_WANT_TICKS = 0x04
+SUB_TIME_ON_REQUEST = 0x08
 
 
 # -- keys -----------------------------------------------------------------------------------
@@ -508,8 +515,9 @@ class Subscribe:
     """"Own" route: what this node takes from the wire (node → arbiter, on its tx key).
 
     ``filters`` None: every frame. Error frames always pass, as SocketCAN's error mask
-    lets them. ``want_time``: also send me the lockstep ``TIME`` events; ``want_ticks``:
-    and the world's ticks as ``TICK`` events (lockstep).
+    lets them. ``want_time``: also send me the lockstep ``TIME`` events — with
+    ``time_on_request``, only those I ask for (:class:`WantTime`); ``want_ticks``: and the
+    world's ticks as ``TICK`` events (lockstep).
     """
 
     KIND: ClassVar[int] = KIND_SUBSCRIBE
@@ -517,6 +525,7 @@ class Subscribe:
     receive_own: bool = False
     want_time: bool = False
     want_ticks: bool = False
+    time_on_request: bool = False
 
     def pack(self) -> bytes:
         """Encode: ``u8 kind (7), u8 version, u8 flags, u16 count``, then per filter
@@ -524,7 +533,8 @@ class Subscribe:
         filters = self.filters or ()
         flags = ((SUB_RECEIVE_OWN if self.receive_own else 0)
                  | (SUB_WANT_TIME if self.want_time else 0)
-                 | (SUB_WANT_TICKS if self.want_ticks else 0))
+                 | (SUB_WANT_TICKS if self.want_ticks else 0)
+                 | (SUB_TIME_ON_REQUEST if self.time_on_request else 0))
         return _SUBSCRIBE.pack(KIND_SUBSCRIBE, SCHEMA_VERSION, flags, len(filters)) + b"".join(
             _FILTER.pack(*f) for f in filters)
 
@@ -545,7 +555,35 @@ class Subscribe:
         if any(ext > 2 for _, _, ext in filters):
             raise WireFormatError("Subscribe filter has an unknown extended value")
         return cls(filters or None, bool(flags & SUB_RECEIVE_OWN), bool(flags & SUB_WANT_TIME),
-                   bool(flags & SUB_WANT_TICKS))
+                   bool(flags & SUB_WANT_TICKS), bool(flags & SUB_TIME_ON_REQUEST))
+
+
+@dataclass(frozen=True)
+class WantTime:
+    """Lockstep, "own" route with ``Subscribe.time_on_request``: "send me one ``TIME``
+    event once the bus reaches ``bus_time_ns``" (node → arbiter). The node sends it when it
+    starts to wait for that bus time; a node that waits for none is sent no ``TIME``
+    event, and so not woken by them. If the bus is there already, the event comes at once;
+    :data:`NEVER_NS` withdraws the last ask (the node no longer waits).
+    """
+
+    KIND: ClassVar[int] = KIND_WANT_TIME
+    bus_time_ns: int
+
+    def pack(self) -> bytes:
+        """Encode: ``u8 kind (9), u8 version, i64 bus_time_ns``."""
+        return _WANT_TIME.pack(KIND_WANT_TIME, SCHEMA_VERSION, self.bus_time_ns)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> WantTime:
+        """Decode; raises :class:`hil.WireFormatError` on a malformed payload."""
+        if len(payload) != _WANT_TIME.size:
+            raise WireFormatError(f"WantTime is {_WANT_TIME.size} bytes, got {len(payload)}")
+        kind, version, t = _WANT_TIME.unpack(payload)
+        if kind != KIND_WANT_TIME or version != SCHEMA_VERSION:
+            raise WireFormatError(
+                f"expected WantTime (kind {KIND_WANT_TIME}), got kind {kind} v{version}")
+        return cls(t)
 
 
 def pack_bundle(messages: Sequence[bytes]) -> bytes:
@@ -575,6 +613,7 @@ def iter_bundle(payload: bytes) -> Iterator[bytes]:
         offset += n
     if offset != end:
         raise WireFormatError(f"Bundle has {end - offset} trailing bytes")
+
 
 
 @dataclass(frozen=True)
@@ -728,7 +767,7 @@ class EventKind(enum.IntEnum):
     REFUSED = 3  # a second process claimed a node name in use; detail = its session id
     TIME = 4  # lockstep: bus time reached bus_time_ns; every delivery up to it was sent
     BARRIER = 5  # the node's Barrier (token in detail) was reached: earlier tx all taken
-    TICK = 6  # lockstep: the world's frame at bus_time_ns began; every delivery before it sent
+    TICK = 6  # lockstep: the world's frame at bus_time_ns began; every delivery up to it sent
 
 
 class Mode(enum.IntEnum):
