@@ -943,13 +943,24 @@ class Run(Launcher):
             FLAG_EXTENDED,
             FLAG_FD,
             FLAG_REMOTE,
+            KIND_BUNDLE,
             KIND_EVENT,
             KIND_RX,
             BusEvent,
             EventKind,
             iter_rx_records,
+            iter_unbundled,
         )
 
+        if payload and payload[0] == KIND_BUNDLE:  # a lockstep frame's log, TIME event too
+            try:
+                parts = list(iter_unbundled(payload))
+            except ValueError:
+                self.events("malformed", source=f"can/{channel}")
+                return
+            for part in parts:
+                self._on_rx(channel, part)
+            return
         if payload and payload[0] == KIND_EVENT:
             # Bus events travel on the same key; a lockstep TIME event says every frame up
             # to that bus time has been delivered (the end of a run waits for it).

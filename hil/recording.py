@@ -467,13 +467,24 @@ class _Decoder:
             FLAG_EXTENDED,
             FLAG_FD,
             FLAG_REMOTE,
+            KIND_BUNDLE,
             KIND_EVENT,
             KIND_RX,
             BusEvent,
             EventKind,
             iter_rx_records,
+            iter_unbundled,
         )
 
+        if payload[:1] == bytes((KIND_BUNDLE,)):  # a lockstep frame's log, in one sample
+            try:
+                parts = list(iter_unbundled(payload))
+            except ValueError:
+                self.malformed += 1
+                return
+            for part in parts:
+                self._rx(channel, part, pub_ns)
+            return
         if payload[:1] == bytes((KIND_EVENT,)):
             try:
                 ev = BusEvent.unpack(payload)

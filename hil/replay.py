@@ -340,23 +340,23 @@ class _AttachWatch:
     """Watches a bus's event stream for a node other than ours attaching."""
 
     def __init__(self, session: Any, run_id: str, channel: str, ours: str) -> None:
-        from hil.vcan.wire import KIND_EVENT, BusEvent, EventKind, log_key
+        from hil.vcan.wire import KIND_EVENT, BusEvent, EventKind, iter_unbundled, log_key
 
         self.cond = threading.Condition()
         self.nodes: list[str] = []
 
         def on_rx(sample: Any) -> None:
-            payload = sample.payload.to_bytes()
-            if payload[:1] != bytes((KIND_EVENT,)):
-                return
             try:
-                ev = BusEvent.unpack(payload)
+                for payload in iter_unbundled(sample.payload.to_bytes()):
+                    if payload[:1] != bytes((KIND_EVENT,)):
+                        continue
+                    ev = BusEvent.unpack(payload)
+                    if ev.event is EventKind.ATTACHED and ev.node != ours:
+                        with self.cond:
+                            self.nodes.append(ev.node)
+                            self.cond.notify_all()
             except ValueError:
                 return
-            if ev.event is EventKind.ATTACHED and ev.node != ours:
-                with self.cond:
-                    self.nodes.append(ev.node)
-                    self.cond.notify_all()
 
         # The arbiter's record stream carries every event, whatever route the nodes read.
         self.sub = session.declare_subscriber(log_key(run_id, channel), on_rx)

@@ -37,3 +37,17 @@ def test_a_wait_for_bus_time_and_the_time_on_request_flag_round_trip() -> None:
         with pytest.raises(WireFormatError, match="WantTime"):
             WantTime.unpack(bad)
 
+
+def test_a_frames_log_goes_in_one_bundle_and_reads_back_in_order() -> None:
+    from hil.vcan.wire import BUNDLE_PART_MAX, bundle_all, iter_unbundled, pack_bundle
+
+    small = [bytes([2, k]) for k in range(3)]
+    big = b"\x02" * (BUNDLE_PART_MAX + 1)  # too long for a bundle's u16 length: alone
+    assert bundle_all([]) == [] and bundle_all(small[:1]) == small[:1]
+    out = bundle_all([*small, big, small[0]])
+    assert len(out) == 3 and out[1] is big and out[2] == small[0]
+    assert [p for o in out for p in iter_unbundled(o)] == [*small, big, small[0]]
+    with pytest.raises(WireFormatError, match="inside a bundle"):
+        list(iter_unbundled(pack_bundle([small[0], pack_bundle(small)])))
+    with pytest.raises(WireFormatError, match="truncated"):
+        list(iter_unbundled(out[0][:-1]))

@@ -123,6 +123,7 @@ from hil.vcan.wire import (
     TxBatch,
     WantTime,
     arbiter_token_key,
+    bundle_all,
     fault_key,
     filters_match,
     iter_bundle,
@@ -919,7 +920,7 @@ class _Bus:
                 if pub is None:
                     pub = pubs[dest] = self._declare_pub(dest)
                 pub.put(payload)
-            for payload in log_payloads:
+            for payload in bundle_all(log_payloads):  # a frame's log: one sample
                 self.log_pub.put(payload)
         except zenoh.ZError:
             if self._stop.is_set():

@@ -10,7 +10,8 @@ Key space of one bus ``<ch>`` in run ``<run>`` (all built with :func:`envsim.wir
                                                             takes (nodes on the "own" route)
     ants/<run>/can/<ch>/log                arbiter → tools  every delivery and event, for
                                                             recorders (lockstep: once a
-                                                            frame, before its TIME event)
+                                                            frame, with its TIME event, in
+                                                            one Bundle)
     ants/<run>/can/<ch>/node/<node>/<zid>/<route>
                                            liveliness token of an attached node
     ants/<run>/can/<ch>/arbiter            liveliness token: the arbiter serves <ch>
@@ -53,7 +54,9 @@ event of a bus time (:class:`WantTime`).
 ``Bundle`` (kind 8, node → arbiter): ``u16 count``, then per message ``u16 length``
 and the message (a ``TxAt``, ``Idle``, ``Subscribe``…), taken in order as if sent one by
 one. A lockstep node sends the frames it answers a delivery with and the ``Idle`` that
-follows them as one bundle: one message instead of one per frame.
+follows them as one bundle: one message instead of one per frame. The arbiter's ``log``
+stream bundles its messages the same way (``RxBatch`` and ``BusEvent``; read them with
+:func:`iter_unbundled`).
 
 Routes. A node on the ``all`` route (:data:`ROUTE_ALL`: no filters, own echo wanted)
 takes the bus's one ``rx`` stream, every delivery of the wire. A node on the ``own`` route
@@ -125,12 +128,14 @@ __all__ = [
     "WantTime",
     "arbiter_token_key",
     "arbiter_token_wildcard",
+    "bundle_all",
     "fault_key",
     "filters_from_python_can",
     "filters_match",
     "frame_flags",
     "iter_bundle",
     "iter_rx_records",
+    "iter_unbundled",
     "local_key",
     "log_key",
     "node_rx_key",
@@ -165,7 +170,7 @@ KIND_BARRIER = 4
 KIND_TX_AT = 5  # lockstep: one frame with the bus time it is to enter arbitration
 KIND_IDLE = 6  # lockstep: "I have handled every delivery before seq, and promise …"
 KIND_SUBSCRIBE = 7  # "own" route: what this node takes from the wire
-KIND_BUNDLE = 8  # several node → arbiter messages in one (lockstep: answers and Idle)
+KIND_BUNDLE = 8  # several messages in one (a node's answers and Idle; a frame's log)
 KIND_WANT_TIME = 9  # lockstep, "own" route: "send me a TIME event once the bus reaches t"
 
 ROUTE_ALL = "all"  # the node reads the bus's rx stream (every delivery)
@@ -587,7 +592,8 @@ class WantTime:
 
 
 def pack_bundle(messages: Sequence[bytes]) -> bytes:
-    """Several node → arbiter messages as one :data:`KIND_BUNDLE` payload."""
+    """Several messages (node → arbiter, or the arbiter's log) as one :data:`KIND_BUNDLE`
+    payload."""
     return _HEAD.pack(KIND_BUNDLE, SCHEMA_VERSION, len(messages)) + b"".join(
         _PART.pack(len(m)) + m for m in messages)
 
@@ -614,6 +620,44 @@ def iter_bundle(payload: bytes) -> Iterator[bytes]:
     if offset != end:
         raise WireFormatError(f"Bundle has {end - offset} trailing bytes")
 
+
+BUNDLE_PART_MAX = 0xFFFF  # a bundled message's length is a u16
+
+
+def bundle_all(messages: Sequence[bytes]) -> list[bytes]:
+    """``messages`` as few payloads as a bundle's limits allow, in order: runs of two or
+    more that fit go in one :data:`KIND_BUNDLE`, the rest as they are (the arbiter's log
+    stream: a lockstep frame's deliveries and its ``TIME`` event in one sample)."""
+    out: list[bytes] = []
+    run: list[bytes] = []
+
+    def close_run() -> None:
+        if run:
+            out.append(pack_bundle(run) if len(run) > 1 else run[0])
+            run.clear()
+
+    for m in messages:
+        if len(m) > BUNDLE_PART_MAX:
+            close_run()
+            out.append(m)
+            continue
+        run.append(m)
+        if len(run) == BUNDLE_PART_MAX:  # the count is a u16 too
+            close_run()
+    close_run()
+    return out
+
+
+def iter_unbundled(payload: bytes) -> Iterator[bytes]:
+    """A payload's messages: a bundle's, in order, or the payload itself. Raises
+    :class:`hil.WireFormatError` for a malformed bundle or one inside a bundle."""
+    if payload[:1] != bytes((KIND_BUNDLE,)):
+        yield payload
+        return
+    for part in iter_bundle(payload):
+        if part[:1] == bytes((KIND_BUNDLE,)):
+            raise WireFormatError("a bundle inside a bundle")
+        yield part
 
 
 @dataclass(frozen=True)
