@@ -7,7 +7,9 @@ the start, at the end and at most,
 and its growth in KiB per simulated hour, fitted (least squares) over the run's second half
 so that start-up and warm-up (caches filling, the first images) do not count. A process is
 *flat* when that growth would add less than ``FLAT_SHARE`` of its memory over a simulated
-month. Ticks: telemetry must have one row per body per frame, every frame.
+month. Then each process's private memory at a few sim times spread over the run: its
+memory over time. Ticks: telemetry must have one row per body per frame, every frame
+(read line by line: a simulated month of it is gigabytes).
 
 Run a soak with ``hil run scenarios/soak.toml`` (4 sails, a simulated month; shorten it
 with ``--set run.duration_s=…``), then this on its folder — or on the folder of a soak
@@ -17,19 +19,23 @@ still going (or killed), to see its figures so far.
 from __future__ import annotations
 
 import argparse
+import bisect
 import csv
 import json
 import math
 import sys
 import tomllib
-from collections import Counter, defaultdict
+from array import array
+from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 MONTH_S = 30 * 86_400
 FLAT_SHARE = 0.10  # growth over a month below this share of the memory: flat
 HOUR_S = 3600.0
+OVER_TIME_POINTS = 7  # columns of the memory-over-time table
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,30 @@ def memory_trends(rows: list[dict[str, str]]) -> list[MemoryTrend]:
     return out
 
 
+def memory_over_time(rows: list[dict[str, str]], points: int = OVER_TIME_POINTS
+                     ) -> dict[str, object]:
+    """Each process's private memory (KiB, as :func:`memory_trends`) at ``points`` sim
+    times evenly spread over the run, from its first sample to its last: the latest sample
+    at or before each. ``{"sim_s": [...], "private_kib": {process: [...]}}``."""
+    by: dict[str, list[tuple[float, int]]] = defaultdict(list)
+    for r in rows:
+        by[r["process"]].append((int(r["sim_time_ns"]) / 1e9,
+                                 int(r["rss_kib"]) - int(r.get("shmem_kib") or 0)))
+    if not by:
+        return {"sim_s": [], "private_kib": {}}
+    t0 = min(pts[0][0] for pts in by.values() if pts)
+    t1 = max(max(t for t, _ in pts) for pts in by.values())
+    n = max(1, points)
+    times = [t0 + (t1 - t0) * i / max(1, n - 1) for i in range(n)]
+    out: dict[str, list[int | None]] = {}
+    for name, pts in sorted(by.items()):
+        pts.sort()
+        ts = [t for t, _ in pts]
+        out[name] = [pts[i - 1][1] if (i := bisect.bisect_right(ts, t)) else None
+                     for t in times]
+    return {"sim_s": [round(t, 3) for t in times], "private_kib": out}
+
+
 def _frame_ns(run_dir: Path) -> int:
     """The run's frame length (ns), from the scenario as run (1 s if it is not there)."""
     try:
@@ -90,14 +120,25 @@ def _frame_ns(run_dir: Path) -> int:
         return 1_000_000_000
 
 
-def _telemetry_rows(run_dir: Path) -> Counter[int]:
-    """Rows per frame (sim_time_ns → rows) of ``telemetry.csv``; a last line without its
-    newline (a run still writing, or killed mid-line) is left out."""
+def _rows_per_frame(run_dir: Path, frame_ns: int) -> array[int]:
+    """Rows of ``telemetry.csv`` per frame, by frame index (sim_time_ns // frame_ns), up
+    to the last frame with a row; a last line without its newline (a run still writing,
+    or killed mid-line) is left out. Read line by line: a month's telemetry is gigabytes.
+    """
+    counts = array("I")
     with (run_dir / "telemetry.csv").open() as fh:
-        lines = fh.readlines()
-    if lines and not lines[-1].endswith("\n"):
-        lines.pop()
-    return Counter(int(r["sim_time_ns"]) for r in csv.DictReader(lines))
+        header = fh.readline().rstrip("\n").split(",")
+        if "sim_time_ns" not in header:
+            raise ValueError(f"{run_dir / 'telemetry.csv'}: no sim_time_ns column")
+        col = header.index("sim_time_ns")
+        for line in fh:
+            if not line.endswith("\n"):
+                break
+            k = int(line.split(",", col + 1)[col]) // frame_ns
+            if k >= len(counts):
+                counts.frombytes(bytes(counts.itemsize * (k + 1 - len(counts))))  # zeros
+            counts[k] += 1
+    return counts
 
 
 def ticks_lost(run_dir: Path, summary: dict[str, object] | None = None) -> tuple[int, int]:
@@ -106,16 +147,15 @@ def ticks_lost(run_dir: Path, summary: dict[str, object] | None = None) -> tuple
     The frames expected are those from 0 to the last frame written, or the summary's count
     if that is more. With no ``summary`` (a run still going, or killed before its end) the
     last frame does not count while its rows are still coming."""
-    rows = _telemetry_rows(run_dir)
-    bodies = max(rows.values(), default=0)
-    times = sorted(rows)
-    if summary is None and times and rows[times[-1]] < bodies:
-        del rows[times.pop()]
-    written = times[-1] // _frame_ns(run_dir) + 1 if times else 0  # frames 0 … last
+    rows = _rows_per_frame(run_dir, _frame_ns(run_dir))
+    bodies = max(rows, default=0)
+    if summary is None and rows and rows[-1] < bodies:
+        rows.pop()
+    written = len(rows)  # frames 0 … last
     # An interrupted run's summary counts the frames of the world's last status, which
     # the telemetry of its last few frames may pass: expect whichever is more.
     frames = max(written, int(str(summary.get("frames") or 0))) if summary else written
-    full = sum(1 for n in rows.values() if n == bodies)
+    full = rows.count(bodies) if bodies else 0
     return frames, frames - full
 
 
@@ -129,6 +169,7 @@ def analyse(run_dir: Path) -> dict[str, object]:
     with path.open() as fh:
         samples = list(csv.DictReader(fh))
     trends = memory_trends(samples)
+    over_time = memory_over_time(samples)
     summary_path = run_dir / "summary.json"
     summary: dict[str, object] | None = None
     if summary_path.exists():
@@ -145,7 +186,21 @@ def analyse(run_dir: Path) -> dict[str, object]:
             "realtime_factor": summary.get("realtime_factor"),
             "frames": frames, "ticks_lost": lost,
             "memory": [asdict(t) for t in trends],
+            "memory_over_time": over_time,
             "all_flat": all(t.flat for t in trends)}
+
+
+def _print_over_time(over: dict[str, Any]) -> None:
+    times = over["sim_s"]
+    if not times:
+        return
+    days = times[-1] >= 2 * 86_400
+    unit, div = ("day", 86_400.0) if days else ("h", HOUR_S)
+    print(f"\nprivate MiB over the run (at sim {unit})")
+    print(f"{'process':<22}" + "".join(f"{t / div:>9.1f}" for t in times))
+    for name, kib in over["private_kib"].items():
+        print(f"{name:<22}" + "".join(f"{'-' if k is None else f'{k / 1024:.1f}':>9}"
+                                     for k in kib))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -172,6 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{m['last_kib'] / 1024:>9.1f} {m['max_kib'] / 1024:>8.1f} "
               f"{m['growth_kib_per_h']:>10.1f} {100 * m['month_growth_share']:>8.2f}  "
               f"{'yes' if m['flat'] else 'NO'}")
+    _print_over_time(a["memory_over_time"])  # type: ignore[arg-type]
     return 0 if a["all_flat"] and a["ticks_lost"] == 0 else 1
 
 

@@ -110,3 +110,27 @@ def test_an_interrupted_run_whose_telemetry_passed_its_summary_loses_nothing(
     a = analyse(d)
     assert a["frames"] == 10 and a["ticks_lost"] == 0
     assert main([str(d)]) == 0
+
+
+def test_memory_over_time_is_each_process_at_evenly_spread_sim_times(tmp_path: Path) -> None:
+    from hil.soak import memory_over_time
+
+    leak = 100.0  # KiB per sim hour, over a simulated day
+    a = analyse(_run_dir(tmp_path, leak))
+    over = a["memory_over_time"]
+    assert over["sim_s"] == [k * 4 * 3600.0 for k in range(7)]  # type: ignore[index]
+    world = over["private_kib"]["world"]  # type: ignore[index]
+    assert world[0] == 5_000  # the start-up sample
+    assert world[1:] == [20_000 + round(leak * k * 4) for k in range(1, 7)]
+    # A process first sampled late has no figure before that
+    rows = [{"sim_time_ns": str(t * 10**9), "process": p, "rss_kib": "10"}
+            for t, p in [(0, "a"), (50, "a"), (100, "a"), (60, "late"), (100, "late")]]
+    assert memory_over_time(rows, 3)["private_kib"] == {"a": [10, 10, 10],
+                                                        "late": [None, None, 10]}
+    assert memory_over_time([]) == {"sim_s": [], "private_kib": {}}
+
+
+def test_telemetry_without_its_time_column_is_refused(tmp_path: Path) -> None:
+    d = _run_dir(tmp_path, 0.0)
+    (d / "telemetry.csv").write_text("body,x_m\nsail0,1.0\n")
+    assert main([str(d)]) == 2
