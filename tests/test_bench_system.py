@@ -67,6 +67,11 @@ def test_flight_software_holds_theta_and_the_run_folder_is_complete(hil_bench) -
     assert summary["buses"]["sail0"]["frames"] == 160 * 13  # the ICD's 13 frames a second
     # The clock and the actuator took the world's 160 ticks from their bus, not zenoh.
     assert summary["buses"]["sail0"]["ticks_relayed"] == 160
+    # The actuator waits for a frame's end only until the frame's command comes: the
+    # arbiter sent it the TIME events of the frames without one (before the flight
+    # software's first command), not one a frame.
+    act = summary["buses"]["sail0"]["nodes"]["actuator"]
+    assert act["time_events"] <= 5, act
     errs = summary["estimate_errors"]["sail0"]
     assert errs["theta_deg"]["rms"] < 0.01 and errs["sun_distance_au"]["rms"] < 5e-3
     rows = (out / "telemetry.csv").read_text().splitlines()

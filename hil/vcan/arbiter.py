@@ -310,6 +310,7 @@ class _Route:
     want_ticks: bool = False
     time_on_request: bool = False  # TIME events only when asked (WantTime), one per ask
     time_wanted_ns: int = NEVER_NS  # time_on_request: the bus time it waits for
+    time_events: int = 0  # TIME events sent to it (each one wakes it)
     last_seq: int = -1  # seq of the last delivery it was sent: lockstep, it owes an Idle
     _takes: dict[tuple[int, bool], bool] = field(default_factory=dict)
 
@@ -340,11 +341,11 @@ class _Route:
         answered)."""
         if not (self.own and self.want_time):
             return False
-        if not self.time_on_request:
-            return True
-        if t_ns < self.time_wanted_ns:
-            return False
-        self.time_wanted_ns = NEVER_NS
+        if self.time_on_request:
+            if t_ns < self.time_wanted_ns:
+                return False
+            self.time_wanted_ns = NEVER_NS
+        self.time_events += 1
         return True
 
 
@@ -776,6 +777,7 @@ class _Bus:
                                 and self.last_time_ns >= 0):
                             # It asks now: tell it where the bus is (its stream is in
                             # order, so every earlier delivery is already on its way).
+                            r.time_events += 1
                             self.events.append((r.key, BusEvent(
                                 EventKind.TIME, 0, "", self.last_time_ns,
                                 mode=Mode.LOCKSTEP)))
@@ -1119,7 +1121,8 @@ class _Bus:
                 }
                 if name in self.attached:
                     state, tec, rec = m.node_counters(name)
-                    entry.update(state=state.value, tec=tec, rec=rec)
+                    entry.update(state=state.value, tec=tec, rec=rec,
+                                 time_events=self.attached[name].time_events)
                 nodes[name] = entry
             return {
                 "run": self.run,
