@@ -98,7 +98,7 @@ def memory_over_time(rows: list[dict[str, str]], points: int = OVER_TIME_POINTS
                                  int(r["rss_kib"]) - int(r.get("shmem_kib") or 0)))
     if not by:
         return {"sim_s": [], "private_kib": {}}
-    t0 = min(pts[0][0] for pts in by.values() if pts)
+    t0 = min(min(t for t, _ in pts) for pts in by.values())
     t1 = max(max(t for t, _ in pts) for pts in by.values())
     n = max(1, points)
     times = [t0 + (t1 - t0) * i / max(1, n - 1) for i in range(n)]

@@ -37,13 +37,13 @@ Bus time, integer ns, comes from one of two clocks:
     it publishes a ``TIME`` event: to every node that wants them, or, for a node that asks
     only when it waits (``Subscribe.time_on_request``), once the bus reaches the time it
     asked for (``WantTime``), so a node that waits for no bus time is not woken by them.
-    Same inputs, same bits. The round runs on the thread
-    that brings the last answer, zenoh's or the local links' hub's (no hand-over to another
-    thread on the way). Nodes that
-    ask (``Subscribe.want_ticks``) also get each world tick as a ``TICK`` event, sent once
-    the wire has delivered everything before the tick's time: a device that sends on the
-    world's frames (the clock, the actuator) takes them in bus order from its link, one
-    message, where a zenoh sample from the world costs its process three threads' wake-ups.
+    Same inputs, same bits. The round runs on the thread that brings the last answer,
+    zenoh's or the local links' hub's (no hand-over to another thread on the way). Nodes
+    that ask (``Subscribe.want_ticks``) also get each world tick as a ``TICK`` event, sent
+    once the wire has delivered everything up to the tick's time: a device that sends on
+    the world's frames (the clock, the actuator) takes them in bus order from its link,
+    one message, where a zenoh sample from the world costs its process three threads'
+    wake-ups.
 
 Nodes attach and detach through zenoh liveliness tokens: a node process that dies (even by
 SIGKILL) loses its TCP link, zenoh withdraws its token, and the arbiter detaches it; its
