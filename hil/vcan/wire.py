@@ -448,6 +448,18 @@ def unpack_tx_at(payload: bytes) -> tuple[int, Frame]:
     return at_ns, _frame_from(ident, flags, dlc, payload[_TX_AT.size:])
 
 
+def _unpack_fixed(payload: bytes, st: struct.Struct, kind: int, name: str) -> tuple[Any, ...]:
+    """The fields after ``kind, version`` of a fixed-size message; raises
+    :class:`hil.WireFormatError` for a wrong length, kind or schema version."""
+    if len(payload) != st.size:
+        raise WireFormatError(f"{name} is {st.size} bytes, got {len(payload)}")
+    got_kind, version, *fields = st.unpack(payload)
+    if got_kind != kind or version != SCHEMA_VERSION:
+        raise WireFormatError(f"expected {name} (kind {kind}, schema {SCHEMA_VERSION}), "
+                              f"got kind {got_kind}, schema {version}")
+    return tuple(fields)
+
+
 @dataclass(frozen=True)
 class Idle:
     """Lockstep: a node has handled every delivery with seq < ``next_seq`` and is waiting.
@@ -468,11 +480,7 @@ class Idle:
     @classmethod
     def unpack(cls, payload: bytes) -> Idle:
         """Decode; raises :class:`hil.WireFormatError` on a malformed payload."""
-        if len(payload) != _IDLE.size:
-            raise WireFormatError(f"Idle is {_IDLE.size} bytes, got {len(payload)}")
-        kind, version, next_seq, promise = _IDLE.unpack(payload)
-        if kind != KIND_IDLE or version != SCHEMA_VERSION:
-            raise WireFormatError(f"expected Idle (kind {KIND_IDLE}), got kind {kind} v{version}")
+        next_seq, promise = _unpack_fixed(payload, _IDLE, KIND_IDLE, "Idle")
         return cls(next_seq, promise)
 
 
@@ -582,12 +590,7 @@ class WantTime:
     @classmethod
     def unpack(cls, payload: bytes) -> WantTime:
         """Decode; raises :class:`hil.WireFormatError` on a malformed payload."""
-        if len(payload) != _WANT_TIME.size:
-            raise WireFormatError(f"WantTime is {_WANT_TIME.size} bytes, got {len(payload)}")
-        kind, version, t = _WANT_TIME.unpack(payload)
-        if kind != KIND_WANT_TIME or version != SCHEMA_VERSION:
-            raise WireFormatError(
-                f"expected WantTime (kind {KIND_WANT_TIME}), got kind {kind} v{version}")
+        (t,) = _unpack_fixed(payload, _WANT_TIME, KIND_WANT_TIME, "WantTime")
         return cls(t)
 
 
@@ -674,14 +677,7 @@ class Barrier:
     @classmethod
     def unpack(cls, payload: bytes) -> Barrier:
         """Decode; raises :class:`hil.WireFormatError` on a malformed payload."""
-        if len(payload) != _BARRIER.size:
-            raise WireFormatError(f"Barrier is {_BARRIER.size} bytes, got {len(payload)}")
-        kind, version, token = _BARRIER.unpack(payload)
-        if kind != KIND_BARRIER or version != SCHEMA_VERSION:
-            raise WireFormatError(
-                f"expected Barrier (kind {KIND_BARRIER}, schema {SCHEMA_VERSION}), "
-                f"got kind {kind}, schema {version}"
-            )
+        (token,) = _unpack_fixed(payload, _BARRIER, KIND_BARRIER, "Barrier")
         return cls(token)
 
 
