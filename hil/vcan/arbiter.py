@@ -773,24 +773,16 @@ class _Bus:
                     if r is not None and r.own:
                         had_time = r.want_time
                         r.subscribe(item)
-                        if (r.want_time and not had_time and not r.time_on_request
-                                and self.last_time_ns >= 0):
+                        if not (had_time or r.time_on_request):
                             # It asks now: tell it where the bus is (its stream is in
                             # order, so every earlier delivery is already on its way).
-                            r.time_events += 1
-                            self.events.append((r.key, BusEvent(
-                                EventKind.TIME, 0, "", self.last_time_ns,
-                                mode=Mode.LOCKSTEP)))
+                            self._time_now_to(r)
                     continue
                 if isinstance(item, WantTime):
                     r = self.attached.get(node)
                     if r is not None and r.own and r.want_time:
                         r.time_wanted_ns = item.bus_time_ns
-                        if self.last_time_ns >= 0 and r.sends_time(self.last_time_ns):
-                            # The bus is there already: say so at once.
-                            self.events.append((r.key, BusEvent(
-                                EventKind.TIME, 0, "", self.last_time_ns,
-                                mode=Mode.LOCKSTEP)))
+                        self._time_now_to(r)  # the bus is there already: say so at once
                     continue
                 if isinstance(item, Idle):
                     if node in self.attached:
@@ -826,6 +818,13 @@ class _Bus:
                 deadline = self.deadline_ns
                 due = nxt is not None and (deadline is None or nxt < deadline)
         return due
+
+    def _time_now_to(self, r: _Route) -> None:
+        """Queue a ``TIME`` event of where the bus is for ``r``, if it is sent one now
+        (:meth:`_Route.sends_time`). Under the lock."""
+        if self.last_time_ns >= 0 and r.sends_time(self.last_time_ns):
+            self.events.append((r.key, BusEvent(EventKind.TIME, 0, "", self.last_time_ns,
+                                                mode=Mode.LOCKSTEP)))
 
     # -- deliveries -------------------------------------------------------------------------
 
