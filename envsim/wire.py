@@ -53,6 +53,8 @@ __all__ = [
     "key",
     "loopback_endpoint",
     "new_run_id",
+    "tick_sent_at",
+    "tick_sent_at_of",
     "zenoh_config",
 ]
 
@@ -246,6 +248,29 @@ class ClockTick:
                 f"0x{cls.KIND:02X} schema {cls.VERSION}"
             )
         return cls(sim_time_ns)
+
+
+_SENT_AT = struct.Struct("<q")
+
+
+def tick_sent_at(monotonic_ns: int) -> bytes:
+    """Real time: the zenoh attachment of a :class:`ClockTick`, the world's
+    ``CLOCK_MONOTONIC`` (ns) when it sent the tick, packed as one little-endian i64.
+
+    The buses run on the wall clock in real time, so the bench dates their frames by the
+    world's ticks: by when the tick was sent, not by when it reached the bench (a receiver
+    busy elsewhere would date a frame that came just after the tick into the frame before).
+    Lockstep ticks carry none: there the buses run in sim time.
+    """
+    return _SENT_AT.pack(monotonic_ns)
+
+
+def tick_sent_at_of(attachment: bytes | None) -> int | None:
+    """The sending time packed by :func:`tick_sent_at`, or None if there is none or it is
+    not 8 bytes."""
+    if attachment is None or len(attachment) != _SENT_AT.size:
+        return None
+    return int(_SENT_AT.unpack(attachment)[0])
 
 
 # The world's messages live beside it in envsim.messages; devices import them from here.

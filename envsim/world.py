@@ -607,7 +607,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m envsim.world CONFIG.json``."""
     import zenoh
 
-    from envsim.wire import ClockTick, clock_key, direct_callback, key, zenoh_config
+    from envsim.wire import (
+        ClockTick,
+        clock_key,
+        direct_callback,
+        key,
+        tick_sent_at,
+        zenoh_config,
+    )
 
     args = list(sys.argv[1:] if argv is None else argv)
     if len(args) != 1:
@@ -743,7 +750,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         box.holds.discard(t)
                         break
                     box.cond.wait(0.1)
-            pub_clock.put(ClockTick(t).pack())
+            if cfg.time_mode == "lockstep":
+                pub_clock.put(ClockTick(t).pack())
+            else:  # the bench dates the buses' frames (wall clock) by when ticks went out
+                pub_clock.put(ClockTick(t).pack(), attachment=tick_sent_at(time.monotonic_ns()))
             if effect_devices and cfg.time_mode == "lockstep":
                 # What the rig, the LEDs, the shutters did before t is in this frame's
                 # picture: wait for each one's done mark (their buses got to t).

@@ -617,10 +617,13 @@ class Run(Launcher):
         self._drained = threading.Condition()
         self._match_lock = threading.Lock()  # truth and bus frames come on different threads
         # Real time: the buses run on the wall clock. The arbiter's clock origin and, per
-        # world tick, when it reached us, turn a frame's bus time into sim time.
+        # world tick, when the world sent it, turn a frame's bus time into sim time.
         self._rt_origin_ns: int | None = None
         self._tick_mono: list[int] = []
         self._tick_sim: list[int] = []
+        # Real time: estimates on the bus after the last tick we have: their frame is known
+        # once the next tick comes (it may reach us after them), or the run ends.
+        self._undated: list[tuple[int, str, dict[str, Any]]] = []
         self.finished = threading.Event()
         # Faults: (id, fault) in the order they were declared or injected; the world's last
         # clock tick; restarts due (sim ns, process name, down since sim ns).
@@ -755,17 +758,37 @@ class Run(Launcher):
     def _frame_ns(self) -> int:
         return int(self.sc.data["run"]["frame_ms"]) * 1_000_000
 
+    def _date_tick(self, t: int, sent_ns: int | None) -> None:
+        """Real time: keep when the world sent the tick of frame ``t`` (CLOCK_MONOTONIC,
+        from the tick's attachment; else when it reached us), and match the estimates that
+        waited for it: those on the bus before it belong to the frames before."""
+        if self._rt_origin_ns is None:
+            return
+        mono = time.monotonic_ns() if sent_ns is None else sent_ns
+        with self._match_lock:
+            if self._tick_mono and mono < self._tick_mono[-1]:
+                return  # out of order (only a receipt time can be): the frame keeps its start
+            self._tick_mono.append(mono)
+            self._tick_sim.append(t)
+            if len(self._tick_mono) > 2 * TICKS_KEPT:
+                del self._tick_mono[:TICKS_KEPT], self._tick_sim[:TICKS_KEPT]
+            ready = [u for u in self._undated if u[0] < mono]
+            self._undated = [u for u in self._undated if u[0] >= mono]
+        for u_mono, channel, sig in ready:
+            self._match_at(self._sim_ns_at(u_mono), channel, sig)
+
+    def _date_the_rest(self) -> None:
+        """At the end: the estimates after the last tick are in its frame."""
+        with self._match_lock:
+            rest, self._undated = self._undated, []
+        for mono, channel, sig in rest:
+            self._match_at(self._sim_ns_at(mono), channel, sig)
+
     def _on_tick(self, t: int) -> None:
         """A world frame starts at sim ``t``: log the faults that fire or clear, and do the
         process faults (on zenoh's thread: a signal lands within the frame)."""
         from hil.faults import ProcessFault
 
-        if self._rt_origin_ns is not None:
-            with self._match_lock:
-                self._tick_mono.append(time.monotonic_ns())
-                self._tick_sim.append(t)
-                if len(self._tick_mono) > 2 * TICKS_KEPT:
-                    del self._tick_mono[:TICKS_KEPT], self._tick_sim[:TICKS_KEPT]
         with self._fault_lock:
             self.tick_ns = max(self.tick_ns, t)
             for fid, f in self.fault_schedule:
@@ -1022,13 +1045,22 @@ class Run(Launcher):
 
     def _sim_ns_of(self, bus_s: float) -> int:
         """The sim time of a frame's bus timestamp (seconds). Lockstep: the same. Real
-        time: the bus runs on the wall clock, so the sim time of the last world tick that
-        reached us before it, plus the wall time since then at the run's factor (within
-        that frame)."""
+        time: the bus runs on the wall clock, so see :meth:`_sim_ns_at`."""
         t = round(bus_s * 1e9)
         if self._rt_origin_ns is None:
             return t
-        mono = self._rt_origin_ns + t
+        return self._sim_ns_at(self._rt_origin_ns + t)
+
+    def _mono_of(self, bus_s: float) -> int | None:
+        """Real time: CLOCK_MONOTONIC of a bus timestamp; None in lockstep."""
+        if self._rt_origin_ns is None:
+            return None
+        return self._rt_origin_ns + round(bus_s * 1e9)
+
+    def _sim_ns_at(self, mono: int) -> int:
+        """Real time: the sim time at CLOCK_MONOTONIC ``mono``: that of the last world tick
+        sent before it, plus the wall time since then at the run's factor (within that
+        frame)."""
         run = self.sc.data["run"]
         frame_ns = int(run["frame_ms"]) * 1_000_000
         with self._match_lock:
@@ -1052,8 +1084,22 @@ class Run(Launcher):
             self.events("mode", sail=channel, mode=mode,
                         mode_name=Mode(mode).name if mode in Mode._value2member_map_ else "?",
                         sim_time_ns=self._sim_ns_of(msg.timestamp))
+        mono = self._mono_of(msg.timestamp)
+        if mono is not None:
+            with self._match_lock:
+                if not self._tick_mono or mono >= self._tick_mono[-1]:
+                    # After the last tick we have: the next may be on its way to us.
+                    self._undated.append((mono, channel, sig))
+                    if len(self._undated) > TICKS_KEPT:  # no more ticks come: keep the last
+                        del self._undated[:-TICKS_KEPT // 2]
+                    return
+        self._match_at(self._sim_ns_of(msg.timestamp), channel, sig)
+
+    def _match_at(self, sim_ns: int, channel: str, sig: dict[str, Any]) -> None:
+        """Match estimates on the bus at ``sim_ns`` with the truth of their frame, now or
+        when it comes."""
         frame_ns = int(self.sc.data["run"]["frame_ms"]) * 1_000_000
-        frame_t = self._sim_ns_of(msg.timestamp) // frame_ns * frame_ns
+        frame_t = sim_ns // frame_ns * frame_ns
         with self._match_lock:
             truth = self.truth_by_time.get(frame_t)
             if truth is None:
@@ -1131,6 +1177,7 @@ class Run(Launcher):
             direct_callback,
             key,
             new_run_id,
+            tick_sent_at_of,
             zenoh_config,
         )
         from hil.faults import from_scenario
@@ -1212,6 +1259,8 @@ class Run(Launcher):
                     except ValueError:
                         self.events("malformed", source="clock")
                         return
+                    att = sample.attachment
+                    self._date_tick(t, tick_sent_at_of(None if att is None else bytes(att)))
                     self._on_tick(t)
 
                 def on_held(sample: Any) -> None:
@@ -1452,6 +1501,7 @@ class Run(Launcher):
     # -- summary ---------------------------------------------------------------------------
     def write_summary(self) -> dict[str, Any]:
         """``summary.json``: the figures of the run."""
+        self._date_the_rest()
         st = self.world_status
         sim_s = st.sim_time_ns / 1e9 if st else 0.0
         started = self.run_wall_start or self.wall_start
