@@ -1046,10 +1046,8 @@ class Run(Launcher):
     def _sim_ns_of(self, bus_s: float) -> int:
         """The sim time of a frame's bus timestamp (seconds). Lockstep: the same. Real
         time: the bus runs on the wall clock, so see :meth:`_sim_ns_at`."""
-        t = round(bus_s * 1e9)
-        if self._rt_origin_ns is None:
-            return t
-        return self._sim_ns_at(self._rt_origin_ns + t)
+        mono = self._mono_of(bus_s)
+        return round(bus_s * 1e9) if mono is None else self._sim_ns_at(mono)
 
     def _mono_of(self, bus_s: float) -> int | None:
         """Real time: CLOCK_MONOTONIC of a bus timestamp; None in lockstep."""
