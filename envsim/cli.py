@@ -14,15 +14,27 @@ from envsim.constants import CONSTANT_SETS
 from envsim.integrators import INTEGRATORS
 
 
-def _positive(kind: type[float] | type[int]):  # type: ignore[no-untyped-def]
+def positive(kind: type[float] | type[int]):  # type: ignore[no-untyped-def]
+    """An argparse ``type``: a number of ``kind`` above 0, else a usage error (status 2)."""
     def parse(text: str) -> float | int:
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
+            what = "an integer" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
         if value <= 0:
             raise argparse.ArgumentTypeError(f"expected a value > 0, got {text}")
         return value
+
+    return parse
+
+
+def positive_list(kind: type[float] | type[int]):  # type: ignore[no-untyped-def]
+    """An argparse ``type``: comma-separated numbers of ``kind``, each above 0."""
+    one = positive(kind)
+
+    def parse(text: str) -> list[float | int]:
+        return [one(x.strip()) for x in text.split(",")]
 
     return parse
 
@@ -165,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     def common(sp: argparse.ArgumentParser, integrator: bool = True) -> None:
         sp.add_argument(
             "--au",
-            type=_positive(float),
+            type=positive(float),
             default=1.0,
             metavar="R",
             help="orbit radius in AU (default 1)",
@@ -182,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(lf, integrator=False)
     lf.add_argument(
         "--step",
-        type=_positive(float),
+        type=positive(float),
         default=5.0,
         metavar="DEG",
         help="θ step in degrees (default 5)",
@@ -197,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DEG",
         help="θ the sail holds, degrees (−35.3 slows it, +35.3 speeds it)",
     )
-    rc.add_argument("--days", type=_positive(float), default=30.0, metavar="D")
+    rc.add_argument("--days", type=positive(float), default=30.0, metavar="D")
     rc.add_argument(
         "--t0",
         type=int,

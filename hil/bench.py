@@ -541,7 +541,7 @@ def _capacity_fps(bitrate: int = 1_000_000) -> float:
 
 def _can_bench(args: argparse.Namespace) -> int:
     capacity = _capacity_fps()
-    loads = [float(x) for x in args.loads.split(",")]
+    loads = list(args.loads)
     results: list[RunResult] = []
     with TemporaryDirectory() as tmp:
         for load in loads:
@@ -779,7 +779,7 @@ def _loop_bench(args: argparse.Namespace) -> int:
     link_rtt = local_round_trip_us()
     results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="hil-loop-") as tmp:
-        for n in (int(x) for x in args.sails.split(",")):
+        for n in args.sails:
             results.append(loop_figures(n, args.duration, Path(tmp), args.devices))
     if args.json:
         print(json.dumps({"loop": results, "zenoh_round_trip_us": rtt,
@@ -838,18 +838,22 @@ def _loop_bench(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m hil.bench``."""
+    from envsim.cli import positive, positive_list
+
     parser = argparse.ArgumentParser(prog="python -m hil.bench", description=__doc__)
     sub = parser.add_subparsers(dest="what", required=True)
     p = sub.add_parser("can", help="virtual CAN bus: throughput, order, latency, CPU")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--nodes", type=int, default=3, help="node processes (3)")
-    p.add_argument("--duration", type=float, default=3.0, help="seconds of traffic per run")
-    p.add_argument("--loads", default="0.5,1.0",
+    p.add_argument("--nodes", type=positive(int), default=3, help="node processes (3)")
+    p.add_argument("--duration", type=positive(float), default=3.0,
+                   help="seconds of traffic per run")
+    p.add_argument("--loads", type=positive_list(float), default="0.5,1.0",
                    help="offered loads as fractions of bus capacity (0.5,1.0)")
     p.set_defaults(func=_can_bench)
     lp = sub.add_parser("loop", help="the whole bench in lockstep: sim s per wall s")
-    lp.add_argument("--sails", default="1,4,10", help="sail counts (1,4,10)")
-    lp.add_argument("--duration", type=float, default=600.0,
+    lp.add_argument("--sails", type=positive_list(int), default="1,4,10",
+                    help="sail counts (1,4,10)")
+    lp.add_argument("--duration", type=positive(float), default=600.0,
                     help="sim seconds per run (600: long enough that start-up transients "
                          "and one-off costs, such as the first memory sample, weigh little)")
     lp.add_argument("--devices", choices=sorted(LOOP_DEVICES), default="basic",

@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from hil import ConfigError
 from hil.faults import CatalogueEntry, catalogue
 from hil.launcher import Run
 from hil.scenario import Scenario, load, validate
@@ -165,7 +166,7 @@ def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
         known = {e.name: e for e in entries}
         unknown = [n for n in names if n not in known]
         if unknown:
-            raise ValueError(f"unknown fault {unknown[0]!r}; expected 'all' or names from: "
+            raise ConfigError(f"unknown fault {unknown[0]!r}; expected 'all' or names from: "
                              f"{', '.join(known)}")
         entries = [known[n] for n in names]
     out.mkdir(parents=True, exist_ok=True)

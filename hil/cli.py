@@ -33,7 +33,7 @@ from typing import Any, NamedTuple, TextIO
 
 import can
 
-from hil import HilError
+from hil import ConfigError, HilError
 from hil.vcan.bits import CAN_FD_LENGTHS
 
 __all__ = ["COMMANDS", "build_parser", "format_frame_line", "format_log_line", "main",
@@ -90,11 +90,11 @@ def format_frame_line(timestamp: float, channel: str, ident: int, data: bytes, d
 def _hex_bytes(text: str, what: str) -> bytes:
     digits = text.replace(".", "")
     if len(digits) % 2:
-        raise ValueError(f"{what}: odd number of hex digits in {text!r}")
+        raise ConfigError(f"{what}: odd number of hex digits in {text!r}")
     try:
         return bytes.fromhex(digits)
     except ValueError:
-        raise ValueError(f"{what}: {text!r} is not hex bytes") from None
+        raise ConfigError(f"{what}: {text!r} is not hex bytes") from None
 
 
 def parse_frame(text: str) -> can.Message:
@@ -105,34 +105,34 @@ def parse_frame(text: str) -> can.Message:
     nibble (1 = BRS, 2 = ESI) then data; FD data is padded with zeros to the next valid FD
     length, as the kernel does. Bytes may be separated by dots (``11.22.33``).
 
-    :raises ValueError: with what is wrong and the accepted forms.
+    :raises ConfigError: (a ValueError) with what is wrong and the accepted forms.
     """
     usage = ("expected <id>#<data>, <id>#R[len], or <id>##<flags><data>; <id> is 3 hex "
              "digits (standard) or 8 (extended), e.g. 123#DEADBEEF")
     ident_text, sep, rest = text.strip().partition("#")
     if not sep:
-        raise ValueError(f"{text!r}: no '#'; {usage}")
+        raise ConfigError(f"{text!r}: no '#'; {usage}")
     if len(ident_text) not in (3, 8):
-        raise ValueError(f"{text!r}: id {ident_text!r} must be 3 or 8 hex digits; {usage}")
+        raise ConfigError(f"{text!r}: id {ident_text!r} must be 3 or 8 hex digits; {usage}")
     try:
         ident = int(ident_text, 16)
     except ValueError:
-        raise ValueError(f"{text!r}: id {ident_text!r} is not hex; {usage}") from None
+        raise ConfigError(f"{text!r}: id {ident_text!r} is not hex; {usage}") from None
     extended = len(ident_text) == 8
     if not extended and ident > 0x7FF:
-        raise ValueError(f"{text!r}: standard id 0x{ident:X} > 0x7FF")
+        raise ConfigError(f"{text!r}: standard id 0x{ident:X} > 0x7FF")
     if extended and ident > 0x1FFFFFFF:
-        raise ValueError(f"{text!r}: extended id 0x{ident:X} > 0x1FFFFFFF")
+        raise ConfigError(f"{text!r}: extended id 0x{ident:X} > 0x1FFFFFFF")
     if rest.startswith("#"):
         if len(rest) < 2:
-            raise ValueError(f"{text!r}: CAN FD needs a flags nibble after '##'; {usage}")
+            raise ConfigError(f"{text!r}: CAN FD needs a flags nibble after '##'; {usage}")
         try:
             nibble = int(rest[1], 16)
         except ValueError:
-            raise ValueError(f"{text!r}: FD flags {rest[1]!r} is not a hex digit") from None
+            raise ConfigError(f"{text!r}: FD flags {rest[1]!r} is not a hex digit") from None
         data = _hex_bytes(rest[2:], text)
         if len(data) > 64:
-            raise ValueError(f"{text!r}: CAN FD carries at most 64 bytes, got {len(data)}")
+            raise ConfigError(f"{text!r}: CAN FD carries at most 64 bytes, got {len(data)}")
         length = next(n for n in CAN_FD_LENGTHS if n >= len(data))
         data += bytes(length - len(data))
         return can.Message(arbitration_id=ident, is_extended_id=extended, is_fd=True,
@@ -141,12 +141,12 @@ def parse_frame(text: str) -> can.Message:
     if rest[:1] in ("R", "r"):
         dlc_text = rest[1:]
         if dlc_text and not (dlc_text.isdigit() and int(dlc_text) <= 8):
-            raise ValueError(f"{text!r}: remote length {dlc_text!r} must be 0..8")
+            raise ConfigError(f"{text!r}: remote length {dlc_text!r} must be 0..8")
         return can.Message(arbitration_id=ident, is_extended_id=extended,
                            is_remote_frame=True, dlc=int(dlc_text or 0))
     data = _hex_bytes(rest, text)
     if len(data) > 8:
-        raise ValueError(f"{text!r}: classical CAN carries at most 8 bytes (use ## for FD)")
+        raise ConfigError(f"{text!r}: classical CAN carries at most 8 bytes (use ## for FD)")
     return can.Message(arbitration_id=ident, is_extended_id=extended, data=data)
 
 
@@ -619,6 +619,9 @@ def _main(argv: Sequence[str] | None) -> int:
         return 2
     try:
         status: int = args.func(args)
+    except ConfigError as exc:  # bad input (an argument, a setting): a usage error
+        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     except (HilError, can.CanError, ValueError) as exc:
         print(f"hil {args.command}: error: {exc}", file=sys.stderr)
         return 1

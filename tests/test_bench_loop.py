@@ -145,3 +145,20 @@ def test_the_render_benchmark_refuses_an_empty_loop(capsys: pytest.CaptureFixtur
         main(["render", "--loop-sails", "0"])
     assert exc.value.code == 2
     assert "--loop-sails must be ≥ 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("args", "said"), [
+    (["loop", "--sails", "0"], "--sails: expected a value > 0, got 0"),
+    (["loop", "--sails", "1,x"], "--sails: expected an integer, got 'x'"),
+    (["loop", "--duration", "-5"], "--duration: expected a value > 0, got -5"),
+    (["can", "--nodes", "0"], "--nodes: expected a value > 0, got 0"),
+    (["can", "--loads", "0.5,half"], "--loads: expected a number, got 'half'"),
+])
+def test_the_benchmarks_refuse_bad_arguments_before_starting_anything(
+        args: list[str], said: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from hil.bench import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code == 2
+    assert said in capsys.readouterr().err

@@ -53,7 +53,7 @@ def test_campaign_of_two_faults_writes_its_tables(tmp_path: Path,
 def test_campaign_refuses_an_unknown_fault(tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     assert hil_main(["campaign", "scenarios/single-sail.toml", "--faults", "melt",
-                     "--out", str(tmp_path / "c")]) == 1
+                     "--out", str(tmp_path / "c")]) == 2
     assert "unknown fault 'melt'" in capsys.readouterr().err
 
 

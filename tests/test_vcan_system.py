@@ -521,7 +521,7 @@ def test_cansend_refuses_bad_syntax(arbiter_factory: Callable[..., ArbiterProces
         [PY, "-m", "hil.cli", "cansend", "sail0", "--endpoint", arb.endpoint, "--run", arb.run,
          "1234#00"], capture_output=True, text=True, timeout=GUARD_S,
     )
-    assert out.returncode == 1
+    assert out.returncode == 2, "bad input: a usage error"
     assert "must be 3 or 8 hex digits" in out.stderr
 
 
