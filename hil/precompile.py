@@ -11,6 +11,7 @@ frames as the wire delivers them — is compiled before anyone's first run.
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 import tempfile
@@ -22,7 +23,12 @@ ROOT = Path(__file__).resolve().parents[1]
 RUNS = (("firefly.toml", 12), ("stereo-ranging.toml", 4), ("bulk-link.toml", 152))
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    """Run the short scenarios of :data:`RUNS`; 0 once every one has run, 1 if one failed."""
+    argparse.ArgumentParser(
+        prog="python -m hil.precompile",
+        description="compile the bench's numba kernels into their disk cache (setup runs "
+                    "it; about a minute)").parse_args(argv)
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="hil-precompile-") as tmp:
         for name, seconds in RUNS:
