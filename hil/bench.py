@@ -541,7 +541,7 @@ def _capacity_fps(bitrate: int = 1_000_000) -> float:
 
 def _can_bench(args: argparse.Namespace) -> int:
     capacity = _capacity_fps()
-    loads = list(args.loads)
+    loads: list[float] = args.loads
     results: list[RunResult] = []
     with TemporaryDirectory() as tmp:
         for load in loads:

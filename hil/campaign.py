@@ -167,7 +167,7 @@ def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
         unknown = [n for n in names if n not in known]
         if unknown:
             raise ConfigError(f"unknown fault {unknown[0]!r}; expected 'all' or names from: "
-                             f"{', '.join(known)}")
+                              f"{', '.join(known)}")
         entries = [known[n] for n in names]
     out.mkdir(parents=True, exist_ok=True)
     frame_ns = int(base.data["run"]["frame_ms"]) * 1_000_000
