@@ -13,7 +13,8 @@ memory over time. Ticks: telemetry must have one row per body per frame, every f
 
 Run a soak with ``hil run scenarios/soak.toml`` (4 sails, a simulated month; shorten it
 with ``--set run.duration_s=…``), then this on its folder — or on the folder of a soak
-still going (or killed), to see its figures so far.
+still going (or killed), to see its figures so far, the share of its duration done and the
+wall time the rest takes at its rate so far.
 """
 
 from __future__ import annotations
@@ -111,13 +112,19 @@ def memory_over_time(rows: list[dict[str, str]], points: int = OVER_TIME_POINTS
     return {"sim_s": [round(t, 3) for t in times], "private_kib": out}
 
 
-def _frame_ns(run_dir: Path) -> int:
-    """The run's frame length (ns), from the scenario as run (1 s if it is not there)."""
+def _run_setting(run_dir: Path, name: str) -> float | None:
+    """A number of the ``[run]`` table of the scenario as run; None if it is not there."""
     try:
         with (run_dir / "scenario.toml").open("rb") as fh:
-            return int(tomllib.load(fh).get("run", {}).get("frame_ms", 1000)) * 1_000_000
-    except (OSError, tomllib.TOMLDecodeError, TypeError, ValueError):
-        return 1_000_000_000
+            return float(tomllib.load(fh).get("run", {})[name])
+    except (OSError, tomllib.TOMLDecodeError, KeyError, TypeError, ValueError):
+        return None
+
+
+def _frame_ns(run_dir: Path) -> int:
+    """The run's frame length (ns), from the scenario as run (1 s if it is not there)."""
+    frame_ms = _run_setting(run_dir, "frame_ms")
+    return round((1000.0 if frame_ms is None else frame_ms) * 1_000_000)
 
 
 def _rows_per_frame(run_dir: Path, frame_ns: int) -> array[int]:
@@ -175,19 +182,34 @@ def analyse(run_dir: Path) -> dict[str, object]:
     if summary_path.exists():
         summary = json.loads(summary_path.read_text())
     frames, lost = ticks_lost(run_dir, summary)
+    duration_s = _run_setting(run_dir, "duration_s")
+    wall_left_s: float | None = None
     if summary is None:
         last = samples[-1] if samples else {}
         wall = float(last.get("wall_s") or 0.0)
         sim = int(last.get("sim_time_ns") or 0) / 1e9
+        rate = sim / wall if wall > 0 else None
         summary = {"outcome": "no summary.json yet (running, or killed before its end)",
-                   "sim_seconds": sim, "realtime_factor": sim / wall if wall > 0 else None}
+                   "sim_seconds": sim, "realtime_factor": rate}
+        if duration_s is not None and rate:
+            # if it is still going: the wall time the rest takes at its rate so far
+            wall_left_s = max(0.0, duration_s - sim) / rate
     return {"run": str(run_dir), "outcome": summary.get("outcome"),
             "sim_seconds": summary.get("sim_seconds"),
+            "duration_s": duration_s, "wall_left_s": wall_left_s,
             "realtime_factor": summary.get("realtime_factor"),
             "frames": frames, "ticks_lost": lost,
             "memory": [asdict(t) for t in trends],
             "memory_over_time": over_time,
             "all_flat": all(t.flat for t in trends)}
+
+
+def _wall(seconds: float) -> str:
+    """A wall-clock span as hours and minutes (or seconds when short)."""
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    h, m = divmod(round(seconds / 60), 60)
+    return f"{h} h {m:02d} min" if h else f"{m} min"
 
 
 def _print_over_time(over: dict[str, Any]) -> None:
@@ -220,6 +242,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{a['run']}: {a['outcome']}, {a['sim_seconds']} sim s at "
           f"{float(str(a['realtime_factor'] or 0)):.1f}x; frames {a['frames']}, "
           f"ticks lost {a['ticks_lost']}")
+    if a["wall_left_s"] is not None and a["duration_s"]:
+        done = float(str(a["sim_seconds"])) / float(str(a["duration_s"]))
+        print(f"  {100 * done:.1f} % of its {float(str(a['duration_s'])):,.0f} sim s; if it is "
+              f"still going, the rest takes {_wall(float(str(a['wall_left_s'])))} at this rate")
     print(f"{'process':<22} {'samples':>7} {'first MiB':>9} {'last MiB':>9} {'max MiB':>8} "
           f"{'KiB/sim h':>10} {'month %':>8}  flat")
     for m in a["memory"]:  # type: ignore[attr-defined]

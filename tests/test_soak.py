@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from hil.soak import FLAT_SHARE, MONTH_S, analyse, main, memory_trends
 
 
@@ -75,10 +77,11 @@ def test_a_shared_memory_segment_mapped_late_is_not_growth() -> None:
     assert not memory_trends(without)[0].flat  # as resident memory, it would look like a leak
 
 
-def test_a_run_still_going_is_read_up_to_its_last_whole_frame(tmp_path: Path) -> None:
+def test_a_run_still_going_is_read_up_to_its_last_whole_frame(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     d = _run_dir(tmp_path, 0.0)
     (d / "summary.json").unlink()  # running, or killed: no summary yet
-    (d / "scenario.toml").write_text("[run]\nframe_ms = 1000\n")
+    (d / "scenario.toml").write_text("[run]\nframe_ms = 1000\nduration_s = 172800.0\n")
     with (d / "telemetry.csv").open("a") as fh:
         fh.write(f"{10 * 10**9},sail0\n")  # frame 10: its ball row not yet written
         fh.write(f"{11 * 10**9},sa")  # and a line cut short
@@ -87,7 +90,18 @@ def test_a_run_still_going_is_read_up_to_its_last_whole_frame(tmp_path: Path) ->
     assert str(a["outcome"]).startswith("no summary.json yet")
     assert a["sim_seconds"] == 24 * 3600.0  # the last memory sample's sim time
     assert a["realtime_factor"] == 24 * 3600.0 / 48  # … over its wall time
+    # half of its two days done in 48 wall s: the rest takes 48 s more at that rate
+    assert a["duration_s"] == 172800.0 and a["wall_left_s"] == 48.0
     assert main([str(d)]) == 0
+    assert "50.0 % of its 172,800 sim s; if it is still going, the rest takes 48 s" in (
+        capsys.readouterr().out)
+
+
+def test_a_finished_run_has_no_time_left(tmp_path: Path) -> None:
+    d = _run_dir(tmp_path, 0.0)
+    (d / "scenario.toml").write_text("[run]\nduration_s = 10.0\n")
+    a = analyse(d)
+    assert a["duration_s"] == 10.0 and a["wall_left_s"] is None
 
 
 def test_a_killed_run_with_a_frame_missing_counts_it(tmp_path: Path) -> None:
