@@ -402,6 +402,9 @@ def test_a_node_is_sent_the_time_events_it_waits_for_and_no_others(
     assert not dev.wait_bus_time(9_000_000, timeout=0)  # a poll asks too…
     dev.forget_bus_time()  # …and this takes it back (with the next message: an Idle)
     assert dev.recv(timeout=0) is None
+    # The word and the world's ticks reach the arbiter by different ways (on zenoh, from
+    # two sessions), in either order: let it have the word before the ticks go out.
+    dev.barrier()
     world_to(11)
     assert times == [1_000_000, 6_000_000], "no TIME event for a wait given up"
     assert dev.wait_bus_time(12_000_000, timeout=GUARD_S) and times[-1] == 12_000_000
