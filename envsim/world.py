@@ -750,10 +750,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         box.holds.discard(t)
                         break
                     box.cond.wait(0.1)
-            if cfg.time_mode == "lockstep":
-                pub_clock.put(ClockTick(t).pack())
-            else:  # the bench dates the buses' frames (wall clock) by when ticks went out
-                pub_clock.put(ClockTick(t).pack(), attachment=tick_sent_at(time.monotonic_ns()))
+            # Real time: the bench dates the buses' frames (wall clock) by when ticks went out.
+            pub_clock.put(ClockTick(t).pack(), attachment=None if cfg.time_mode == "lockstep"
+                          else tick_sent_at(time.monotonic_ns()))
             if effect_devices and cfg.time_mode == "lockstep":
                 # What the rig, the LEDs, the shutters did before t is in this frame's
                 # picture: wait for each one's done mark (their buses got to t).
