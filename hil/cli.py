@@ -376,6 +376,10 @@ def _run(args: argparse.Namespace) -> int:
     for warning in realtime_warnings(sc):
         print(f"hil run: warning: {warning}", file=sys.stderr)
     run = Run(sc, out)
+    if missing := run.missing_programs():
+        for m in missing:
+            print(f"hil run: {m}", file=sys.stderr)
+        return 2
     status = run.execute()
     s: dict[str, Any] = run.summary
     print(f"hil run: {s['outcome']} — {s['sim_seconds']:.1f} sim s in {s['wall_seconds']:.2f} "
@@ -391,10 +395,15 @@ def _run(args: argparse.Namespace) -> int:
             d = fin["along_track_from_ball_m"]
             where = (f", {abs(d):.1f} m {'ahead of' if d > 0 else 'behind'} the ball "
                      f"({fin['speed_diff_m_s']:+.4f} m/s)")
-        print(f"  {sail}: θ {fin.get('theta_deg', float('nan')):+.2f}°{where}; its own "
-              f"estimates: θ rms error {th['rms'] if th else float('nan'):.4f}° (reported "
-              f"in 0.005° steps), sun distance rms error "
-              f"{dist['rms'] if dist else float('nan'):.1e} AU", file=sys.stderr)
+        if th or dist:
+            own = (f"its own estimates: θ rms error "
+                   f"{th['rms'] if th else float('nan'):.4f}° (reported in 0.005° steps), "
+                   f"sun distance rms error {dist['rms'] if dist else float('nan'):.1e} AU")
+        else:  # flight software of the user's that sends no FSW_Estimates, or none yet
+            own = "no FSW_Estimates on its bus to check against the truth"
+        theta = (f"θ {fin['theta_deg']:+.2f}°" if "theta_deg" in fin
+                 else "no telemetry of it")
+        print(f"  {sail}: {theta}{where}; {own}", file=sys.stderr)
     if not args.no_report and sc.data["outputs"].get("report", True):
         # A failed run's report is the most useful one; a report error never changes the
         # run's status.

@@ -40,6 +40,8 @@ import json
 import math
 import os
 import select
+import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -196,12 +198,25 @@ class Launcher:
             cmd = [*user, str(cfg_path)] if user else [sys.executable, "-m", "flightsw", "--config",
                                                         str(cfg_path)]
         log = (log_dir / f"{p.name}.log").open("ab")
-        popen = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, start_new_session=True,
-                                 preexec_fn=self._preexec)
+        try:
+            popen = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True,
+                                     preexec_fn=self._preexec)
+        except OSError as exc:  # a command of the user's not found, not executable, …
+            log.close()
+            raise RunError(f"process {p.name} ({p.role}) could not be started: "
+                           f"{shlex.join(cmd)}: {exc.strerror or exc}") from None
         child = Child(p, popen, log)
         self.children.append(child)
         return child
+
+    def missing_programs(self) -> list[str]:
+        """What is wrong with the scenario's own flight-software commands before anything
+        starts: a program that is neither on PATH nor an executable file."""
+        return [f"sail {sail['name']}: fsw.command {shlex.join(cmd)}: {cmd[0]!r} is not a "
+                f"program on PATH nor an executable file"
+                for sail in self.sc.sails if (cmd := sail["fsw"]["command"])
+                and shutil.which(cmd[0]) is None]
 
     def _user_fsw_command(self, p: Proc) -> list[str] | None:
         for sail in self.sc.sails:
