@@ -5,4 +5,5 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 .venv/bin/ruff check .
 .venv/bin/mypy
+.venv/bin/mypy examples  # the examples for users, outside the packages
 .venv/bin/python -m pytest -q "$@"
