@@ -77,7 +77,13 @@ import numpy as np
 from numba import njit
 
 from envsim import EnvsimError
-from envsim.render.sunsensor import _ZIG_F, _ZIG_R, _ZIG_X
+from envsim.render.deviates import (
+    POISSON_INVERSION_BELOW,
+    ZIG_X,
+    poisson_exact,
+    uniform53,
+    zig32,
+)
 
 __all__ = [
     "CameraConfigError",
@@ -101,7 +107,7 @@ _jit_fast = njit(cache=True, error_model="numpy", boundscheck=False, nogil=True,
                  fastmath={"contract", "arcp", "nsz"})
 _IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 
-_LAMBDA_INVERSION = 10.0  # below: Poisson by inversion (one uniform)
+_LAMBDA_INVERSION = POISSON_INVERSION_BELOW  # below: Poisson by inversion (one uniform)
 _LAMBDA_NORMAL = 100.0  # from here up: Cornish–Fisher normal; between: PTRS
 _READ_SMOOTH_E = 3.0  # read noise from which the Cornish–Fisher normal serves every mean
 _TABLE_MAX_LAMBDA = 30.0  # uniform backgrounds up to this mean are drawn from their exact law
@@ -343,86 +349,16 @@ def blur(mean_e: np.ndarray, sigma_px: float) -> np.ndarray:
 
 
 @_jit
-def _u53(next_u64: Any, state: int) -> float:
-    # 53 random bits → [0, 1), the construction of numpy's own next_double.
-    return float(np.int64(next_u64(state) >> np.uint64(11))) * (1.0 / 9007199254740992.0)
-
-
-# Marsaglia & Tsang's 256-layer ziggurat: the sun sensor's tables, shared.
-
-
-@_jit
-def _zig32(w: np.uint64, next_u64: Any, state: int) -> float:
-    """A standard normal deviate from the 32 random bits in the low half of ``w`` (8 bits
-    choose the layer, 1 the sign, 23 the abscissa); rejections draw fresh words."""
-    while True:
-        layer = np.int64(w & np.uint64(0xFF))
-        negative = (w >> np.uint64(8)) & np.uint64(1)
-        x = float(np.int64((w >> np.uint64(9)) & np.uint64(0x7FFFFF))) * (
-            1.0 / 8388608.0) * _ZIG_X[layer]
-        if x < _ZIG_X[layer + 1]:
-            return -x if negative else x
-        if layer == 0:  # the tail beyond r, by Marsaglia's exponential rejection
-            while True:
-                a = -math.log(1.0 - _u53(next_u64, state)) / _ZIG_R
-                b = -math.log(1.0 - _u53(next_u64, state))
-                if b + b > a * a:
-                    break
-            x = _ZIG_R + a
-            return -x if negative else x
-        f_lo = _ZIG_F[layer]
-        y = f_lo + _u53(next_u64, state) * (_ZIG_F[layer + 1] - f_lo)
-        if y < math.exp(-0.5 * x * x):
-            return -x if negative else x
-        w = next_u64(state)
-
-
-@_jit
 def _normal(res: np.ndarray, next_u64: Any, state: int) -> float:
     """One standard normal deviate; ``res`` keeps the unused half of the last word
     (res[0] the bits, res[1] = 1 when they are there)."""
     if res[1]:
         res[1] = 0
-        return _zig32(res[0], next_u64, state)
+        return zig32(res[0], next_u64, state)
     w = next_u64(state)
     res[0] = w >> np.uint64(32)
     res[1] = 1
-    return _zig32(w, next_u64, state)
-
-
-@_jit
-def _poisson_exact(lam: float, next_u64: Any, state: int) -> float:
-    """One Poisson(lam) deviate, exactly: inversion below λ = 10, Hörmann's transformed
-    rejection (PTRS, numpy's algorithm) above."""
-    if lam < _LAMBDA_INVERSION:
-        u = _u53(next_u64, state)
-        p = math.exp(-lam)
-        cdf = p
-        x = 0
-        while u > cdf and x < 1000:
-            x += 1
-            p *= lam / x
-            cdf += p
-        return float(x)
-    slam = math.sqrt(lam)
-    loglam = math.log(lam)
-    b = 0.931 + 2.53 * slam
-    a = -0.059 + 0.02483 * b
-    invalpha = 1.1239 + 1.1328 / (b - 3.4)
-    vr = 0.9277 - 3.6224 / (b - 2.0)
-    while True:
-        u = _u53(next_u64, state) - 0.5
-        v = _u53(next_u64, state)
-        us = 0.5 - abs(u)
-        k = math.floor((2.0 * a / us + b) * u + lam + 0.43)
-        if us >= 0.07 and v <= vr:
-            return float(k)
-        if k < 0 or (us < 0.013 and v > us):
-            continue
-        if math.log(v) + math.log(invalpha) - math.log(a / (us * us) + b) <= (
-            -lam + k * loglam - math.lgamma(k + 1.0)
-        ):
-            return float(k)
+    return zig32(w, next_u64, state)
 
 
 @njit(inline="always", cache=True, error_model="numpy", boundscheck=False, nogil=True)
@@ -445,7 +381,7 @@ def _pixel(lam: float, full_well: float, read_e: float, inv_gain: float, bias: f
         q = 0.0
         full = False
     elif lam < _LAMBDA_NORMAL:
-        q = _poisson_exact(lam, next_u64, state)
+        q = poisson_exact(lam, next_u64, state)
         full = q >= full_well
     else:
         sq = math.sqrt(lam)
@@ -586,7 +522,7 @@ def _fill_background(flat: np.ndarray, k0: int, cdf: np.ndarray, guide: np.ndarr
         m = pending[q] // _GUIDE_SIZE
         b = pending[q] % _GUIDE_SIZE
         k = -guide[b] - 1
-        u = (b + _u53(next_u64, state)) * (1.0 / _GUIDE_SIZE)
+        u = (b + uniform53(next_u64, state)) * (1.0 / _GUIDE_SIZE)
         while cdf[k] <= u:
             k += 1
         flat[m] = k0 + k
@@ -609,14 +545,14 @@ def _fill_normals(z: np.ndarray, n: int, words: np.ndarray, slow: np.ndarray,
             w = words[k] >> np.uint64(32 * h)
             layer = w & np.uint64(0xFF)  # unsigned: no wraparound checks on the tables
             x = float(np.int64((w >> np.uint64(9)) & np.uint64(0x7FFFFF))) * (
-                1.0 / 8388608.0) * _ZIG_X[layer]
+                1.0 / 8388608.0) * ZIG_X[layer]
             z[i] = -x if (w >> np.uint64(8)) & np.uint64(1) else x
-            if x >= _ZIG_X[layer + np.uint64(1)]:  # 1.2 % of them: a predictable branch
+            if x >= ZIG_X[layer + np.uint64(1)]:  # 1.2 % of them: a predictable branch
                 slow[n_slow] = i
                 n_slow += 1
     for k in range(n_slow):
         i = slow[k]
-        z[i] = _zig32(words[i >> 1] >> np.uint64(32 * (i & 1)), next_u64, state)
+        z[i] = zig32(words[i >> 1] >> np.uint64(32 * (i & 1)), next_u64, state)
 
 
 @_jit_fast

@@ -99,12 +99,8 @@ from numba import njit
 from envsim import EnvsimError
 from envsim.messages_optical import FlashImage
 from envsim.optical import SeenFlash
-from envsim.render.sunsensor import (
-    SunSensorParams,
-    _digitise,
-    _normal,
-    _uniform,
-)
+from envsim.render.deviates import normal53, uniform53
+from envsim.render.sunsensor import SunSensorParams, _digitise
 
 __all__ = [
     "FlashBackground",
@@ -583,7 +579,7 @@ def _tail_draw(lam: float, s: float, x: float, next_u64: Any, state: int) -> flo
             lp += math.log(lam / (k + 1.0))
     kk = max(0, math.floor(lam))  # beyond any representable weight: the Poisson mode
     if total > 0.0:
-        u = _uniform(next_u64, state) * total
+        u = uniform53(next_u64, state) * total
         acc = 0.0
         for m in range(w.shape[0]):
             acc += w[m]
@@ -594,14 +590,14 @@ def _tail_draw(lam: float, s: float, x: float, next_u64: Any, state: int) -> flo
     a = (x - kk) / s
     if a <= 0.5:
         while True:
-            z = _normal(next_u64, state)
+            z = normal53(next_u64, state)
             if z >= a:
                 break
     else:
         alpha = 0.5 * (a + math.sqrt(a * a + 4.0))
         while True:
-            z = a - math.log(1.0 - _uniform(next_u64, state)) / alpha
-            if _uniform(next_u64, state) <= math.exp(-0.5 * (z - alpha) ** 2):
+            z = a - math.log(1.0 - uniform53(next_u64, state)) / alpha
+            if uniform53(next_u64, state) <= math.exp(-0.5 * (z - alpha) ** 2):
                 break
     return kk + s * z
 
@@ -611,10 +607,10 @@ def _binomial_at_least_one(n: int, p: float, h: float, next_u64: Any, state: int
     """Binomial(n, p) conditional on ≥ 1, by inversion; h = −n ln(1 − p)."""
     mean = n * p
     if mean > 50.0:  # the normal limit, where ≥ 1 is all but certain
-        k = math.floor(mean + math.sqrt(mean * (1.0 - p)) * _normal(next_u64, state) + 0.5)
+        k = math.floor(mean + math.sqrt(mean * (1.0 - p)) * normal53(next_u64, state) + 0.5)
         return min(max(k, 1), n)
     p0 = math.exp(-h)
-    u = p0 + _uniform(next_u64, state) * (1.0 - p0)
+    u = p0 + uniform53(next_u64, state) * (1.0 - p0)
     pk = p0
     cdf = p0
     k = 0
@@ -644,7 +640,7 @@ def _stat_events(free: np.ndarray, p_tail: np.ndarray, h_tail: np.ndarray, tile:
     gr2 = gr * gr
     cap = ev_i.shape[0]
     n = 0
-    clock = -math.log(1.0 - _uniform(next_u64, state))
+    clock = -math.log(1.0 - uniform53(next_u64, state))
     for ty in range(ty_n):
         for tx in range(tx_n):
             h = h_tail[ty, tx]
@@ -668,7 +664,7 @@ def _stat_events(free: np.ndarray, p_tail: np.ndarray, h_tail: np.ndarray, tile:
             if clock > h:
                 clock -= h
                 continue
-            clock = -math.log(1.0 - _uniform(next_u64, state))
+            clock = -math.log(1.0 - uniform53(next_u64, state))
             c = _binomial_at_least_one(n_free, p, h, next_u64, state)
             for _ in range(c):
                 if n >= cap:
@@ -677,8 +673,8 @@ def _stat_events(free: np.ndarray, p_tail: np.ndarray, h_tail: np.ndarray, tile:
                 i = y0
                 j = x0
                 for _try in range(100000):
-                    j = x0 + min(int(_uniform(next_u64, state) * (x1 - x0)), x1 - x0 - 1)
-                    i = y0 + min(int(_uniform(next_u64, state) * (y1 - y0)), y1 - y0 - 1)
+                    j = x0 + min(int(uniform53(next_u64, state) * (x1 - x0)), x1 - x0 - 1)
+                    i = y0 + min(int(uniform53(next_u64, state) * (y1 - y0)), y1 - y0 - 1)
                     if gr > 0.0 and (j - gx) ** 2 + (i - gy) ** 2 <= gr2:
                         continue
                     inside = False
@@ -731,7 +727,7 @@ def _stat_cutouts(ev_i: np.ndarray, ev_j: np.ndarray, c: int, k_sigma: float, cx
                       out[m])
             ring = _ring_mean(out[m], half, half, half)
             d = math.floor(_threshold_dn(ring, k_sigma, read_e, gain, bias)) + 1
-            if p_max <= 0.0 or _uniform(next_u64, state) * p_max <= _tail(
+            if p_max <= 0.0 or uniform53(next_u64, state) * p_max <= _tail(
                     lam, read_e, (max(d, d_min) - bias - 0.5) * gain):
                 break
         v = _tail_draw(lam, read_e, (d - bias - 0.5) * gain, next_u64, state)

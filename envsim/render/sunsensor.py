@@ -101,6 +101,7 @@ import numpy as np
 from numba import njit
 
 from envsim import EnvsimError
+from envsim.render.deviates import normal53, poisson_exact, uniform53
 
 __all__ = [
     "SUN_RADIUS_M",
@@ -559,94 +560,6 @@ def _geometry(
 
 
 @_jit
-def _uniform(next_u64: Any, state: int) -> float:
-    # 53 random bits → [0, 1), the construction of numpy's own next_double.
-    return float(np.int64(next_u64(state) >> np.uint64(11))) * (1.0 / 9007199254740992.0)
-
-
-def _ziggurat_tables(layers: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Marsaglia & Tsang's ziggurat for the normal density f(x) = exp(−x²/2), bottom up.
-
-    Layer 0 is the base strip (the rectangle under f(r) plus the tail beyond r); layer
-    i ≥ 1 is the rectangle of width x[i] between the heights f(x[i]) and f(x[i+1]). All have
-    the same area v. Returns (x, f(x)), each of length layers + 1 (x[layers] = 0).
-    """
-    r, v = 3.6541528853610088, 0.00492867323399  # the constants for 256 layers
-    x = np.empty(layers + 1)
-    x[0] = v / math.exp(-0.5 * r * r)
-    x[1] = r
-    for i in range(1, layers - 1):
-        x[i + 1] = math.sqrt(-2.0 * math.log(v / x[i] + math.exp(-0.5 * x[i] * x[i])))
-    x[layers] = 0.0
-    return x, np.exp(-0.5 * x * x)
-
-
-_ZIG_X, _ZIG_F = _ziggurat_tables()
-_ZIG_R = float(_ZIG_X[1])
-
-
-@_jit
-def _normal(next_u64: Any, state: int) -> float:
-    """One standard normal deviate (the ziggurat: 99 % of them for one word and a compare)."""
-    while True:
-        w = next_u64(state)
-        layer = np.int64(w & np.uint64(0xFF))
-        negative = (w >> np.uint64(8)) & np.uint64(1)
-        x = float(np.int64(w >> np.uint64(12))) * (1.0 / 4503599627370496.0) * _ZIG_X[layer]
-        if x < _ZIG_X[layer + 1]:
-            return -x if negative else x
-        if layer == 0:  # the tail beyond r, by Marsaglia's exponential rejection
-            while True:
-                a = -math.log(1.0 - _uniform(next_u64, state)) / _ZIG_R
-                b = -math.log(1.0 - _uniform(next_u64, state))
-                if b + b > a * a:
-                    break
-            x = _ZIG_R + a
-            return -x if negative else x
-        f_lo = _ZIG_F[layer]
-        y = f_lo + _uniform(next_u64, state) * (_ZIG_F[layer + 1] - f_lo)
-        if y < math.exp(-0.5 * x * x):
-            return -x if negative else x
-
-
-@_jit
-def _poisson(lam: float, next_u64: Any, state: int) -> int:
-    """One Poisson(lam) deviate: inversion below λ = 10 (one uniform), Hörmann's
-    transformed rejection (PTRS, numpy's own algorithm) above, ≈ 2.3 uniforms."""
-    if lam < 10.0:
-        u = _uniform(next_u64, state)
-        p = math.exp(-lam)
-        cdf = p
-        x = 0
-        while u > cdf and x < 1000:
-            x += 1
-            p *= lam / x
-            cdf += p
-        return x
-    slam = math.sqrt(lam)
-    loglam = math.nan  # wanted by the slow branch only (one draw in ten)
-    b = 0.931 + 2.53 * slam
-    a = -0.059 + 0.02483 * b
-    invalpha = 1.1239 + 1.1328 / (b - 3.4)
-    vr = 0.9277 - 3.6224 / (b - 2.0)
-    while True:
-        u = _uniform(next_u64, state) - 0.5
-        v = _uniform(next_u64, state)
-        us = 0.5 - abs(u)
-        x = math.floor((2.0 * a / us + b) * u + lam + 0.43)
-        if us >= 0.07 and v <= vr:
-            return x
-        if x < 0 or (us < 0.013 and v > us):
-            continue
-        if loglam != loglam:
-            loglam = math.log(lam)
-        if math.log(v) + math.log(invalpha) - math.log(a / (us * us) + b) <= (
-            -lam + x * loglam - math.lgamma(x + 1.0)
-        ):
-            return x
-
-
-@_jit
 def _digitise(
     mean_e: np.ndarray,
     offset_e: float,
@@ -672,22 +585,22 @@ def _digitise(
     for i in range(rows):
         for j in range(cols):
             if mean_e[i, j] > 0.0:
-                charge[i, j] = _poisson(mean_e[i, j], next_u64, state)
+                charge[i, j] = poisson_exact(mean_e[i, j], next_u64, state)
     if offset_e < 0.5:
         # A faint uniform charge (50 e⁻/s × 200 µs = 0.01 e⁻ per pixel) as its window
         # total, Poisson(n λ), dropped on uniformly chosen pixels: the same distribution
         # as one draw per pixel, for a handful of draws instead of a thousand.
-        for _ in range(_poisson(offset_e * n_px, next_u64, state)):
-            idx = min(int(_uniform(next_u64, state) * n_px), n_px - 1)
+        for _ in range(int(poisson_exact(offset_e * n_px, next_u64, state))):
+            idx = min(int(uniform53(next_u64, state) * n_px), n_px - 1)
             charge[idx // cols, idx % cols] += 1.0
     elif offset_e > 0.0:
         for i in range(rows):
             for j in range(cols):
-                charge[i, j] += _poisson(offset_e, next_u64, state)
+                charge[i, j] += poisson_exact(offset_e, next_u64, state)
     # Read noise: one normal deviate per pixel by the ziggurat, one 64-bit word each.
     z = np.empty(n_px)
     for m in range(n_px):
-        z[m] = _normal(next_u64, state)
+        z[m] = normal53(next_u64, state)
     saturated = 0
     m = 0
     for i in range(rows):
