@@ -1394,6 +1394,10 @@ class Run(Launcher):
                     self.mcap.close(run_dir=self.out)
                 except HilError as exc:  # the file is closed and readable up to the error
                     self.events("mcap_error", error=str(exc))
+            # The last line of every run, however it ended (a SIGKILLed launcher writes
+            # none: its absence says the run was cut short).
+            self.events("run_end", outcome=self.outcome, failure=self.failure,
+                        sim_time_ns=self.world_status.sim_time_ns if self.world_status else 0)
             self.events.close()
             self.finished.set()
         return 0 if self.outcome == "finished" else 1
@@ -1527,6 +1531,7 @@ class Run(Launcher):
         final = self._final_bodies()
         process_stats = {c.proc.name: _process_stats(self.out / "logs" / f"{c.proc.name}.log")
                          for c in self.children}
+        faults = self._fault_summary()
         summary: dict[str, Any] = {
             "scenario": self.sc.source,
             "overrides": self.sc.overrides,
@@ -1555,9 +1560,12 @@ class Run(Launcher):
             "buses": {name: {"frames": self.recorder.frames.get(name, 0),
                              **stats_by_bus.get(name, {})}
                       for name in self.recorder.sail_names},
-            "faults_fired": sum(len(b.get("fault_log", [])) for b in stats_by_bus.values()),
             # the catalogue's faults (hil.faults), declared and injected, as they fired
-            "faults": self._fault_summary(),
+            "faults_fired": faults["fired"],
+            "faults": faults,
+            # frames the buses' faults acted on (dropped, corrupted, delayed, …), every one
+            "bus_fault_actions": sum(int(b.get("fault_log_length") or 0)
+                                     for b in stats_by_bus.values()),
             "process_restarts": self.restart_count,
             "final": final,
             # the swarm's group metrics on the truth (hil.groups; [swarm] of the scenario)
@@ -1661,7 +1669,9 @@ class Run(Launcher):
                     "lockstep_round_wait_s": st.get("lockstep_round_wait_s"),
                     "lockstep_last_to_catch_up": st.get("lockstep_last_to_catch_up"),
                     "nodes": st.get("nodes"),
-                    "fault_log": st.get("fault_log", []),
+                    "fault_log": st.get("fault_log", []),  # its last RECENT_FAULTS entries
+                    "fault_log_length": st.get("fault_log_length",
+                                               len(st.get("fault_log") or [])),
                 }
 
     def _bus_stats(self) -> dict[str, dict[str, Any]]:

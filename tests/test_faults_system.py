@@ -122,9 +122,13 @@ def test_no_tick_lost_and_the_faults_counted(bench: Bench) -> None:
     s = json.loads((out / "summary.json").read_text())
     assert s["faults"]["declared"] == 1 and s["faults"]["injected"] == 1
     assert s["faults"]["fired"] == 2 and s["faults"]["cleared"] == 2
+    assert s["faults_fired"] == 2 and s["bus_fault_actions"] == 0  # no bus fault among them
     assert s["process_restarts"] == 1 and s["outcome"] == "finished"
-    kinds = [json.loads(line)["event"] for line in (out / "events.jsonl").open()]
+    events = [json.loads(line) for line in (out / "events.jsonl").open()]
+    kinds = [e["event"] for e in events]
     assert kinds.count("fault_fired") == 2 and kinds.count("fault_cleared") == 2
+    assert kinds.count("run_end") == 1 and events[-1]["event"] == "run_end"
+    assert (events[-1]["outcome"], events[-1]["sim_time_ns"]) == ("finished", 45 * 10**9)
 
 
 def _alive(pid: int) -> bool:
