@@ -56,6 +56,9 @@ from hil import HilError
 from hil.scenario import Scenario
 from hil.topology import Proc, processes
 
+# A frame of a bus log as the recorder holds it: bus time (ns), id, data, DLC, wire flags.
+_CanRow = tuple[int, int, bytes, int, int]
+
 STOP_GRACE_S = 5.0
 WORLD_DONE_GRACE_S = 2.0  # a world that exited 0: how long its last status may lag its exit
 START_TIMEOUT_S = 120.0
@@ -636,6 +639,8 @@ class Run(Launcher):
         self._rt_origin_ns: int | None = None
         self._tick_mono: list[int] = []
         self._tick_sim: list[int] = []
+        self._rt_anchor: tuple[int, int] | None = None  # the first tick: (sent at, sim ns)
+        self._can_pending: dict[str, list[_CanRow]] = {}  # bus log rows before it
         # Real time: estimates on the bus after the last tick we have: their frame is known
         # once the next tick comes (it may reach us after them), or the run ends.
         self._undated: list[tuple[int, str, dict[str, Any]]] = []
@@ -785,6 +790,8 @@ class Run(Launcher):
                 return  # out of order (only a receipt time can be): the frame keeps its start
             self._tick_mono.append(mono)
             self._tick_sim.append(t)
+            if self._rt_anchor is None:
+                self._rt_anchor = (mono, t)  # the bus logs' sim time runs from here
             if len(self._tick_mono) > 2 * TICKS_KEPT:
                 del self._tick_mono[:TICKS_KEPT], self._tick_sim[:TICKS_KEPT]
             ready = [u for u in self._undated if u[0] < mono]
@@ -973,14 +980,8 @@ class Run(Launcher):
             fn(t)
 
     def _on_rx(self, channel: str, payload: bytes) -> None:
-        from hil.cli import format_frame_line
         from hil.vcan.wire import (
-            FLAG_BRS,
             FLAG_ERROR,
-            FLAG_ESI,
-            FLAG_EXTENDED,
-            FLAG_FD,
-            FLAG_REMOTE,
             KIND_BUNDLE,
             KIND_EVENT,
             KIND_RX,
@@ -1020,7 +1021,7 @@ class Run(Launcher):
             self.events("malformed", source=f"can/{channel}")
             return
         last = self._last_seq.get(channel, -1)
-        lines: list[str] = []
+        rows: list[_CanRow] = []
         listeners = self.can_listeners
         for rec in records:
             seq, t0, _t1, _sender, to, ident, flags, dlc, data = rec
@@ -1031,10 +1032,7 @@ class Run(Launcher):
             if error and to:
                 continue  # a node's own controller state, not something on the wire
             # The line from the record's fields: a Message only for the frames read below.
-            lines.append(format_frame_line(
-                t0 / 1e9, channel, ident, bytes(data), dlc, extended=bool(flags & FLAG_EXTENDED),
-                remote=bool(flags & FLAG_REMOTE), fd=bool(flags & FLAG_FD),
-                brs=bool(flags & FLAG_BRS), esi=bool(flags & FLAG_ESI), error=error))
+            rows.append((t0, ident, bytes(data), dlc, flags))
             if not (listeners or (ident in _READ_IDS and not error)):
                 continue
             msg = _raw_to_message(rec, channel)
@@ -1046,8 +1044,60 @@ class Run(Launcher):
                 self._on_health(channel, msg)
             for fn in listeners:
                 fn(channel, msg)
-        self.recorder.can_lines(channel, lines)
+        self._write_can(channel, rows)
         self._last_seq[channel] = last
+
+    def _write_can(self, channel: str, rows: list[_CanRow]) -> None:
+        """The bus log's lines, stamped in sim seconds. Lockstep: the bus time is sim time.
+        Real time: the bus runs on the wall clock from the arbiter's origin, and the world's
+        frames are paced from its first tick on, so a frame at CLOCK_MONOTONIC m is at sim
+        time t0 + (m − m0) × factor after the first tick (t0, sent at m0); frames that reach
+        us before that tick wait for it (a few, at most a frame's worth)."""
+        if self.sc.data["run"]["time_mode"] != "realtime":
+            self._can_lines(channel, rows, None)
+            return
+        with self._match_lock:
+            anchor = self._rt_anchor
+            # (no clock origin from the arbiter once the run is on: bus times it is)
+            if anchor is None and not (self._rt_origin_ns is None and self.run_wall_start):
+                self._can_pending.setdefault(channel, []).extend(rows)
+                return
+            rows = self._can_pending.pop(channel, []) + rows
+        self._can_lines(channel, rows, anchor)
+
+    def _can_lines(self, channel: str, rows: list[_CanRow],
+                   anchor: tuple[int, int] | None) -> None:
+        from hil.cli import format_frame_line
+        from hil.vcan.wire import (
+            FLAG_BRS,
+            FLAG_ERROR,
+            FLAG_ESI,
+            FLAG_EXTENDED,
+            FLAG_FD,
+            FLAG_REMOTE,
+        )
+
+        if anchor is None or self._rt_origin_ns is None:
+            times = [t0 / 1e9 for t0, *_ in rows]
+        else:
+            m0, sim0 = anchor
+            f = float(self.sc.data["run"]["realtime_factor"])
+            base = self._rt_origin_ns - m0
+            times = [(sim0 + (base + t0) * f) / 1e9 for t0, *_ in rows]
+        self.recorder.can_lines(channel, [format_frame_line(
+            ts, channel, ident, data, dlc, extended=bool(flags & FLAG_EXTENDED),
+            remote=bool(flags & FLAG_REMOTE), fd=bool(flags & FLAG_FD),
+            brs=bool(flags & FLAG_BRS), esi=bool(flags & FLAG_ESI),
+            error=bool(flags & FLAG_ERROR)) for ts, (_, ident, data, dlc, flags) in
+            zip(times, rows, strict=True)])
+
+    def _flush_can_pending(self) -> None:
+        """At the end: frames still waiting for a first tick that never came, in bus time."""
+        with self._match_lock:
+            pending, self._can_pending = self._can_pending, {}
+            anchor = self._rt_anchor
+        for channel, rows in pending.items():
+            self._can_lines(channel, rows, anchor)
 
     @staticmethod
     def _signals(message: Any, msg: Any, choices: bool = False) -> dict[str, Any] | None:
@@ -1387,6 +1437,7 @@ class Run(Launcher):
                 self.events("process_exit", name=c.proc.name, role=c.proc.role,
                             pid=c.popen.pid, exit_code=c.exit_code)
             _restore_signal_handlers(prev_handlers)
+            self._flush_can_pending()
             self.recorder.close()
             self.write_summary()
             if self.mcap is not None:  # after the summary: it is attached to the file

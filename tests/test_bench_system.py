@@ -120,6 +120,14 @@ def test_real_time_mode_paces_the_world_and_dates_bus_frames_in_sim_time(hil_ben
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     modes = [e["sim_time_ns"] for e in events if e["event"] == "mode"]
     assert modes and modes == sorted(modes) and 0 <= modes[0] and modes[-1] <= 150 * 10**9
+    # The bus log is in sim seconds too (the run folder's promise), not the bus's wall
+    # clock: beacon k goes out on the world's tick k, a few wall milliseconds after it.
+    stamps = [(float(line.split()[0].strip("()")), line.split()[2].split("#")[0])
+              for line in (out / "can" / "sail0.log").read_text().splitlines()]
+    beacons = [t for t, ident in stamps if ident == "010"]
+    assert len(beacons) == 150
+    assert all(k <= t < k + 0.5 for k, t in enumerate(beacons)), beacons[:3]
+    assert [t for t, _ in stamps] == sorted(t for t, _ in stamps)
 
 
 def test_real_time_devices_keep_the_icds_timing_so_the_flight_software_holds(hil_bench) -> None:  # type: ignore[no-untyped-def]
