@@ -477,8 +477,9 @@ def ranges(rd: RunData) -> dict[str, dict[str, list[tuple[float, float, float]]]
 
 
 def bus_load_per_second(rd: RunData, bus: str) -> tuple[np.ndarray, np.ndarray]:
-    """Bus load (busy fraction 0..1) per whole second of bus time, from the exact bit count
-    of every logged frame at the scenario's bit rates (error frames not counted)."""
+    """Bus load (busy fraction 0..1) per whole second of the log (sim seconds), from the
+    exact bit count of every logged frame at the scenario's bit rates (error frames not
+    counted). In real time a sim second is 1/factor s of the bus's wall-clock time."""
     from hil.vcan.bits import frame_bits, frame_duration_ns
 
     b = rd.scenario.get("bus", {})
@@ -499,8 +500,11 @@ def bus_load_per_second(rd: RunData, bus: str) -> tuple[np.ndarray, np.ndarray]:
             fb, bitrate, data_bitrate)
     if not busy:
         return np.zeros(0), np.zeros(0)
+    run = rd.scenario.get("run", {})
+    per_s = NS_PER_S / (float(run.get("realtime_factor", 1.0))
+                        if run.get("time_mode") == "realtime" else 1.0)
     secs = np.arange(min(busy), max(busy) + 1)
-    return secs.astype(np.float64), np.asarray([busy.get(int(s), 0) / NS_PER_S for s in secs])
+    return secs.astype(np.float64), np.asarray([busy.get(int(s), 0) / per_s for s in secs])
 
 
 @dataclass
