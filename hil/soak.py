@@ -148,6 +148,18 @@ def _rows_per_frame(run_dir: Path, frame_ns: int) -> array[int]:
     return counts
 
 
+def _run_start_wall(run_dir: Path) -> float | None:
+    """The wall-clock time (epoch s) of the run's ``run_start`` event; None without one."""
+    try:
+        with (run_dir / "events.jsonl").open() as fh:
+            for line in fh:
+                if '"run_start"' in line:
+                    return float(json.loads(line)["wall_time"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return None
+
+
 def ticks_lost(run_dir: Path, summary: dict[str, object] | None = None) -> tuple[int, int]:
     """(frames expected, frames with a row for every body missing) from telemetry.
 
@@ -185,9 +197,17 @@ def analyse(run_dir: Path) -> dict[str, object]:
     duration_s = _run_setting(run_dir, "duration_s")
     wall_left_s: float | None = None
     if summary is None:
-        last = samples[-1] if samples else {}
-        wall = float(last.get("wall_s") or 0.0)
-        sim = int(last.get("sim_time_ns") or 0) / 1e9
+        # As far as the telemetry's whole frames go, over the wall time from the run's
+        # start to the telemetry's last write (memory.csv, sampled every 5 s of wall time,
+        # lags behind it); memory.csv's last sample where the run never logged its start.
+        sim = frames * _frame_ns(run_dir) / 1e9
+        started = _run_start_wall(run_dir)
+        if started is not None:
+            wall = (run_dir / "telemetry.csv").stat().st_mtime - started
+        else:
+            last = samples[-1] if samples else {}
+            wall = float(last.get("wall_s") or 0.0)
+            sim = int(last.get("sim_time_ns") or 0) / 1e9
         rate = sim / wall if wall > 0 else None
         summary = {"outcome": "no summary.json yet (running, or killed before its end)",
                    "sim_seconds": sim, "realtime_factor": rate}

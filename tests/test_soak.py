@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -95,6 +96,25 @@ def test_a_run_still_going_is_read_up_to_its_last_whole_frame(
     assert main([str(d)]) == 0
     assert "50.0 % of its 172,800 sim s; if it is still going, the rest takes 48 s" in (
         capsys.readouterr().out)
+
+
+def test_a_run_still_going_is_as_far_as_its_telemetry_not_its_last_memory_sample(
+        tmp_path: Path) -> None:
+    # memory.csv is sampled every 5 s of wall time: early in a run (or in a short one) its
+    # last sample is far behind the telemetry, and the rate and time left with it.
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / "memory.csv").write_text("wall_s,sim_time_ns,process,rss_kib\n"
+                                  "0.0,0,world,1000\n1.0,1000000000,world,1000\n")
+    (d / "telemetry.csv").write_text("sim_time_ns,body\n" + "".join(
+        f"{k * 10**9},sail0\n{k * 10**9},ball\n" for k in range(10)))
+    (d / "scenario.toml").write_text("[run]\nframe_ms = 1000\nduration_s = 20.0\n")
+    (d / "events.jsonl").write_text(json.dumps({"event": "run_start", "sim_time_ns": 0,
+                                                "wall_time": 1000.0}) + "\n")
+    os.utime(d / "telemetry.csv", (1005.0, 1005.0))  # its last write, 5 s after the start
+    a = analyse(d)
+    assert (a["frames"], a["ticks_lost"], a["sim_seconds"]) == (10, 0, 10.0)
+    assert a["realtime_factor"] == 2.0 and a["wall_left_s"] == 5.0
 
 
 def test_a_finished_run_has_no_time_left(tmp_path: Path) -> None:
