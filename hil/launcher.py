@@ -989,6 +989,7 @@ class Run(Launcher):
             EventKind,
             iter_rx_records,
             iter_unbundled,
+            on_the_wire,
         )
 
         if payload and payload[0] == KIND_BUNDLE:  # a lockstep frame's log, TIME event too
@@ -1020,17 +1021,11 @@ class Run(Launcher):
         except ValueError:
             self.events("malformed", source=f"can/{channel}")
             return
-        last = self._last_seq.get(channel, -1)
         rows: list[_CanRow] = []
         listeners = self.can_listeners
-        for rec in records:
-            seq, t0, _t1, _sender, to, ident, flags, dlc, data = rec
-            if seq == last:
-                continue  # per-recipient copies of one frame: the wire saw it once
-            last = seq
+        for rec in on_the_wire(records, self._last_seq.get(channel, -1)):
+            _seq, t0, _t1, _sender, _to, ident, flags, dlc, data = rec
             error = bool(flags & FLAG_ERROR)
-            if error and to:
-                continue  # a node's own controller state, not something on the wire
             # The line from the record's fields: a Message only for the frames read below.
             rows.append((t0, ident, bytes(data), dlc, flags))
             if not (listeners or (ident in _READ_IDS and not error)):
@@ -1045,7 +1040,8 @@ class Run(Launcher):
             for fn in listeners:
                 fn(channel, msg)
         self._write_can(channel, rows)
-        self._last_seq[channel] = last
+        if records:
+            self._last_seq[channel] = records[-1][0]
 
     def _write_can(self, channel: str, rows: list[_CanRow]) -> None:
         """The bus log's lines, stamped in sim seconds. Lockstep: the bus time is sim time.

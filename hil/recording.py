@@ -474,6 +474,7 @@ class _Decoder:
             EventKind,
             iter_rx_records,
             iter_unbundled,
+            on_the_wire,
         )
 
         if payload[:1] == bytes((KIND_BUNDLE,)):  # a lockstep frame's log, in one sample
@@ -505,26 +506,22 @@ class _Decoder:
             self._raw(f"/can/{channel}/log", payload, pub_ns, "unknown bus log message")
             return
         names = self._node_names.get(channel, {})
-        last = self._last_seq.get(channel, -1)
         try:
-            for seq, t0, t1, sender, to, ident, flags, dlc, data in iter_rx_records(payload):
-                # The same rule as the launcher's candump log: per-recipient copies of one
-                # frame are one frame on the wire; a node's own controller state (an error
-                # frame addressed to one node) is not on the wire at all.
-                if seq == last:
-                    continue
-                last = seq
-                if flags & FLAG_ERROR and to:
-                    continue
-                self.now_ns = max(self.now_ns, t0)
-                self.can_frame(channel, t_ns=t0, t_end_ns=t1, seq=seq, ident=ident,
-                               extended=bool(flags & FLAG_EXTENDED), fd=bool(flags & FLAG_FD),
-                               remote=bool(flags & FLAG_REMOTE), error=bool(flags & FLAG_ERROR),
-                               brs=bool(flags & FLAG_BRS), esi=bool(flags & FLAG_ESI), dlc=dlc,
-                               data=bytes(data), sender=names.get(sender), pub_ns=pub_ns)
+            records = list(iter_rx_records(payload))
         except ValueError:
             self.malformed += 1
-        self._last_seq[channel] = last
+            return
+        # The frames the wire carried, as in the launcher's candump log.
+        for seq, t0, t1, sender, _to, ident, flags, dlc, data in on_the_wire(
+                records, self._last_seq.get(channel, -1)):
+            self.now_ns = max(self.now_ns, t0)
+            self.can_frame(channel, t_ns=t0, t_end_ns=t1, seq=seq, ident=ident,
+                           extended=bool(flags & FLAG_EXTENDED), fd=bool(flags & FLAG_FD),
+                           remote=bool(flags & FLAG_REMOTE), error=bool(flags & FLAG_ERROR),
+                           brs=bool(flags & FLAG_BRS), esi=bool(flags & FLAG_ESI), dlc=dlc,
+                           data=bytes(data), sender=names.get(sender), pub_ns=pub_ns)
+        if records:
+            self._last_seq[channel] = records[-1][0]
 
     # -- zenoh ------------------------------------------------------------------------
     def _raw(self, topic: str, payload: bytes, pub_ns: int, what: str,

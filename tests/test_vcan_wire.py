@@ -51,3 +51,18 @@ def test_a_frames_log_goes_in_one_bundle_and_reads_back_in_order() -> None:
         list(iter_unbundled(pack_bundle([small[0], pack_bundle(small)])))
     with pytest.raises(WireFormatError, match="truncated"):
         list(iter_unbundled(out[0][:-1]))
+
+
+def test_the_recorders_take_each_frame_once_and_no_nodes_own_controller_state() -> None:
+    from hil.vcan.wire import FLAG_ERROR, on_the_wire
+
+    def rec(seq: int, to: int, flags: int = 0) -> tuple[int, int, int, int, int, int, int,
+                                                          int, bytes]:
+        return (seq, seq * 100, seq * 100 + 50, 1, to, 0x123, flags, 1, b"\x00")
+
+    records = [rec(7, 2), rec(8, 2), rec(8, 3),  # frame 8 to two nodes: one on the wire
+               rec(9, 2, FLAG_ERROR),  # an error frame addressed to node 2: its own state
+               rec(10, 0, FLAG_ERROR)]  # an error frame on the wire, to every node
+    # 7 was the last frame of the bus log's message before: a copy of it is not new.
+    assert [r[0] for r in on_the_wire(records, 7)] == [8, 10]
+    assert [r[0] for r in on_the_wire(records, -1)] == [7, 8, 10]

@@ -86,7 +86,7 @@ from __future__ import annotations
 import enum
 import json
 import struct
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -736,6 +736,22 @@ def pack_rx_batch(
 
 RawRx = tuple[int, int, int, int, int, int, int, int, bytes]
 """(seq, t_start_ns, t_end_ns, sender_id, to_id, arbitration_id, flags, dlc, data)."""
+
+
+def on_the_wire(records: Iterable[RawRx], last_seq: int) -> Iterator[RawRx]:
+    """The frames of a bus log's records as the wire carried them, for recorders: the
+    per-recipient copies of one frame (one ``seq``) once, after ``last_seq`` (the seq of
+    the last frame taken from this bus's log before), and no node's own controller state
+    (an error frame addressed to one node is not on the wire)."""
+    last = last_seq
+    for rec in records:
+        seq, to, flags = rec[0], rec[4], rec[6]
+        if seq == last:
+            continue
+        last = seq
+        if flags & FLAG_ERROR and to:
+            continue
+        yield rec
 
 
 def iter_rx_records(payload: bytes) -> Iterator[RawRx]:
