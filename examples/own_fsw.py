@@ -11,6 +11,11 @@ It keeps every device OPERATIONAL and the attitude held:
 * on each complete sun record (SUN_SunAngles + SUN_SunIrradiance) it commands the cycle's
   turning, NONE, without which the actuator goes SAFE after 3 cycles.
 
+What it leaves out, to stay small: it never asks the sun sensor for flash frames (their
+SUN_Flash frames share one Counter per record, so the ICD keys them by Counter and
+FlashIndex, a rule this program lacks); a sun record that does not come gets no NONE of
+its own (after 3 such cycles the actuator goes SAFE, as the ICD says); it turns nothing.
+
 Run it in a scenario with ``[sail.fsw] command = ["python", "examples/own_fsw.py"]``: the
 bench appends the path of a JSON config whose ``bus`` entry holds the ``can.Bus`` arguments
 and whose ``dbc`` entry the DBC's path. It stops on SIGTERM (the bench's stop) and prints
