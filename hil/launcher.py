@@ -1073,19 +1073,27 @@ class Run(Launcher):
             FLAG_REMOTE,
         )
 
-        if anchor is None or self._rt_origin_ns is None:
-            times = [t0 / 1e9 for t0, *_ in rows]
-        else:
-            m0, sim0 = anchor
-            f = float(self.sc.data["run"]["realtime_factor"])
-            base = self._rt_origin_ns - m0
-            times = [(sim0 + (base + t0) * f) / 1e9 for t0, *_ in rows]
+        times = [t0 / 1e9 for t0, *_ in rows]  # bus time, where there is no mapping
+        if anchor is not None:
+            for i, (t0, *_) in enumerate(rows):
+                sim = self._bus_sim_ns(t0)
+                if sim is not None:
+                    times[i] = sim / 1e9
         self.recorder.can_lines(channel, [format_frame_line(
             ts, channel, ident, data, dlc, extended=bool(flags & FLAG_EXTENDED),
             remote=bool(flags & FLAG_REMOTE), fd=bool(flags & FLAG_FD),
             brs=bool(flags & FLAG_BRS), esi=bool(flags & FLAG_ESI),
             error=bool(flags & FLAG_ERROR)) for ts, (_, ident, data, dlc, flags) in
             zip(times, rows, strict=True)])
+
+    def _bus_sim_ns(self, bus_ns: int) -> int | None:
+        """Real time: the sim time (ns) of a bus time, as the bus logs have it; None until
+        the world's first tick is known (or without the arbiter's clock origin)."""
+        anchor, origin = self._rt_anchor, self._rt_origin_ns
+        if anchor is None or origin is None:
+            return None
+        f = float(self.sc.data["run"]["realtime_factor"])
+        return round(anchor[1] + (origin - anchor[0] + bus_ns) * f)
 
     def _flush_can_pending(self) -> None:
         """At the end: frames still waiting for a first tick that never came, in bus time."""
@@ -1277,8 +1285,10 @@ class Run(Launcher):
         if outputs["mcap"] or outputs["mcap_images"]:
             from hil.recording import McapRecorder
 
-            self.mcap = McapRecorder(self.out / "run.mcap", run_id=self.run_id,
-                                     images=bool(outputs["mcap_images"]))
+            self.mcap = McapRecorder(
+                self.out / "run.mcap", run_id=self.run_id, images=bool(outputs["mcap_images"]),
+                bus_to_sim=(self._bus_sim_ns if self.sc.data["run"]["time_mode"] == "realtime"
+                            else None))
         duration_ns = round(self.sc.data["run"]["duration_s"] * 1e9)
         progress = Progress(duration_ns, self.progress_stream)
         self.wall_start = time.monotonic()

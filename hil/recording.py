@@ -51,8 +51,10 @@ numbers, where the id is in the DBC).
 
 Times. Every ``log_time`` is simulated time in integer nanoseconds: the message's own
 ``sim_time_ns`` where it carries one (all of envsim's messages do), a CAN frame's start
-of frame (in lockstep bus time is sim time; in real-time mode it is the arbiter's clock,
-seconds since it started), a bus event's ``bus_time_ns``; a sample without a time of its
+of frame and a bus event's ``bus_time_ns`` (in lockstep bus time is sim time; in
+real-time mode the bus runs on the arbiter's clock, and the recorder maps it to sim time
+with ``bus_to_sim``, the launcher's mapping from the world's first tick at the run's
+factor, as in the candump logs; the message keeps the bus time); a sample without a time of its
 own (stats, tx batches, control) gets the latest sim time the recorder had seen when it
 arrived. ``publish_time`` is the wall-clock receive time (``time.time_ns()``), for
 latency studies only: nothing is ordered by it.
@@ -387,8 +389,10 @@ class _Decoder:
     """Turns zenoh samples and CAN frames into MCAP messages (one thread uses it)."""
 
     def __init__(self, out: _McapFile, *, images: bool, run_id: str | None,
-                 dbc: str | Path | None, transport: bool = True) -> None:
+                 dbc: str | Path | None, transport: bool = True,
+                 bus_to_sim: Callable[[int], int | None] | None = None) -> None:
         self.out = out
+        self._bus_to_sim = bus_to_sim
         self.images = images
         self.transport = transport
         self.skipped_transport = 0
@@ -424,9 +428,18 @@ class _Decoder:
         return m.senders[0].lower() if m is not None and m.senders else None
 
     # -- CAN --------------------------------------------------------------------------
+    def _bus_log_ns(self, bus_ns: int) -> int:
+        """The log time of a bus time: the same in lockstep; in real time the sim time the
+        run maps it to, or the latest sim time seen while the run cannot map it yet."""
+        if self._bus_to_sim is None:
+            return bus_ns
+        sim = self._bus_to_sim(bus_ns)
+        return self.now_ns if sim is None else sim
+
     def can_frame(self, channel: str, *, t_ns: int, t_end_ns: int | None, seq: int | None,
                   ident: int, extended: bool, fd: bool, remote: bool, error: bool, brs: bool,
-                  esi: bool, dlc: int, data: bytes, sender: str | None, pub_ns: int) -> None:
+                  esi: bool, dlc: int, data: bytes, sender: str | None, pub_ns: int,
+                  log_ns: int | None = None) -> None:
         name = None
         signals = None
         if not error and not remote:
@@ -441,7 +454,8 @@ class _Decoder:
                     signals = {k: v if not isinstance(v, float) or math.isfinite(v) else None
                                for k, v in decoded.items()}
         topic = f"/can/{channel}"
-        self.out.json(topic, "ants.CanFrame", _CAN_FRAME_SCHEMA, t_ns, {
+        self.out.json(topic, "ants.CanFrame", _CAN_FRAME_SCHEMA,
+                      t_ns if log_ns is None else log_ns, {
             "timestamp_ns": t_ns, "t_end_ns": t_end_ns, "seq": seq, "arbitration_id": ident,
             "is_extended": extended, "is_fd": fd, "is_remote": remote, "is_error": error,
             "bitrate_switch": brs, "error_state_indicator": esi, "dlc": dlc,
@@ -494,9 +508,10 @@ class _Decoder:
                 return
             if ev.event is EventKind.ATTACHED:
                 self._node_names.setdefault(channel, {})[ev.node_id] = ev.node
-            self.now_ns = max(self.now_ns, ev.bus_time_ns)
+            log_ns = self._bus_log_ns(ev.bus_time_ns)
+            self.now_ns = max(self.now_ns, log_ns)
             self.out.json(f"/can/{channel}/events", "ants.vcan.BusEvent", _BUS_EVENT_SCHEMA,
-                          ev.bus_time_ns, {
+                          log_ns, {
                               "event": ev.event.name, "node_id": ev.node_id, "node": ev.node,
                               "bus_time_ns": ev.bus_time_ns, "bitrate_bps": ev.bitrate_bps,
                               "data_bitrate_bps": ev.data_bitrate_bps, "mode": ev.mode.name,
@@ -514,8 +529,9 @@ class _Decoder:
         # The frames the wire carried, as in the launcher's candump log.
         for seq, t0, t1, sender, _to, ident, flags, dlc, data in on_the_wire(
                 records, self._last_seq.get(channel, -1)):
-            self.now_ns = max(self.now_ns, t0)
-            self.can_frame(channel, t_ns=t0, t_end_ns=t1, seq=seq, ident=ident,
+            log_ns = self._bus_log_ns(t0)
+            self.now_ns = max(self.now_ns, log_ns)
+            self.can_frame(channel, t_ns=t0, t_end_ns=t1, seq=seq, ident=ident, log_ns=log_ns,
                            extended=bool(flags & FLAG_EXTENDED), fd=bool(flags & FLAG_FD),
                            remote=bool(flags & FLAG_REMOTE), error=bool(flags & FLAG_ERROR),
                            brs=bool(flags & FLAG_BRS), esi=bool(flags & FLAG_ESI), dlc=dlc,
@@ -658,7 +674,8 @@ class McapRecorder:
     def __init__(self, path: str | Path, *, images: bool = False, transport: bool = False,
                  run_id: str | None = None, dbc: str | Path | None = None,
                  chunk_size: int = DEFAULT_CHUNK_SIZE,
-                 flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S) -> None:
+                 flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+                 bus_to_sim: Callable[[int], int | None] | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.images = images
@@ -667,7 +684,7 @@ class McapRecorder:
         self.flush_interval_s = flush_interval_s
         self._file = _McapFile(self.path, chunk_size)
         self._dec = _Decoder(self._file, images=images, transport=transport, run_id=run_id,
-                             dbc=dbc)
+                             dbc=dbc, bus_to_sim=bus_to_sim)
         self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._closed = False
         self._close_lock = threading.Lock()

@@ -97,7 +97,7 @@ def test_flight_software_holds_theta_and_the_run_folder_is_complete(hil_bench) -
 
 def test_real_time_mode_paces_the_world_and_dates_bus_frames_in_sim_time(hil_bench) -> None:  # type: ignore[no-untyped-def]
     bench: Bench = hil_bench(SINGLE, "run.duration_s=150", "run.time_mode=realtime",
-                             "run.realtime_factor=20")
+                             "run.realtime_factor=20", "outputs.mcap=true")
     bench.await_telemetry(lambda t: t.sim_time_s >= 1, within_sim_s=30)  # every process up
     assert bench.run.arbiter is not None
     assert {os.sched_getscheduler(p) for p in [bench.run.arbiter.pid, *(
@@ -128,6 +128,15 @@ def test_real_time_mode_paces_the_world_and_dates_bus_frames_in_sim_time(hil_ben
     assert len(beacons) == 150
     assert all(k <= t < k + 0.5 for k, t in enumerate(beacons)), beacons[:3]
     assert [t for t, _ in stamps] == sorted(t for t, _ in stamps)
+    # And so are the MCAP's CAN log times, the same frames at the same sim times; each
+    # message keeps its bus time, the arbiter's clock: 20 sim s of it a wall second.
+    from hil.recording import iter_messages
+
+    mcap = [(t_ns, f["timestamp_ns"]) for _, t_ns, f in iter_messages(
+        out / "run.mcap", ["/can/sail0"]) if f["arbitration_id"] == 0x010]
+    assert [round(t_ns / 1e9, 6) for t_ns, _ in mcap] == beacons
+    (t0, b0) = mcap[0]
+    assert all(abs((b - b0) - (t - t0) / 20) < 1e6 for t, b in mcap)  # within 1 ms
 
 
 def test_real_time_devices_keep_the_icds_timing_so_the_flight_software_holds(hil_bench) -> None:  # type: ignore[no-untyped-def]
