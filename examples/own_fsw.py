@@ -73,9 +73,12 @@ class OwnFsw:
     def accept(self, msg: can.Message) -> bool:
         """The ICD's receiver rules for one frame."""
         ident, data = msg.arbitration_id, bytes(msg.data)
+        if len(data) != self.dlc.get(ident):
+            self.refused += 1
+            return False
         if ident >= E2E_BELOW:
-            return True  # heartbeats carry a Counter only; bulk frames neither
-        if len(data) != self.dlc.get(ident) or data[0] != frame_crc(ident, data):
+            return True  # heartbeats carry a Counter only, not checked here; bulk, neither
+        if data[0] != frame_crc(ident, data):
             self.refused += 1
             return False
         counter, last = data[1] & 0x0F, self.last_counter.get(ident)

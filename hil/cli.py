@@ -400,7 +400,7 @@ def _run(args: argparse.Namespace) -> int:
                    f"{th['rms'] if th else float('nan'):.4f}° (reported in 0.005° steps), "
                    f"sun distance rms error {dist['rms'] if dist else float('nan'):.1e} AU")
         else:  # flight software of the user's that sends no FSW_Estimates, or none yet
-            own = "no FSW_Estimates on its bus to check against the truth"
+            own = "no valid FSW_Estimates on its bus to check against the truth"
         theta = (f"θ {fin['theta_deg']:+.2f}°" if "theta_deg" in fin
                  else "no telemetry of it")
         print(f"  {sail}: {theta}{where}; {own}", file=sys.stderr)

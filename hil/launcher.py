@@ -639,8 +639,7 @@ class Run(Launcher):
         self._rt_origin_ns: int | None = None
         self._tick_mono: list[int] = []
         self._tick_sim: list[int] = []
-        self._rt_anchor: tuple[int, int] | None = None  # the first tick: (sent at, sim ns)
-        self._can_pending: dict[str, list[_CanRow]] = {}  # bus log rows before it
+        self._can_pending: dict[str, list[_CanRow]] = {}  # bus log rows after the last tick
         # Real time: estimates on the bus after the last tick we have: their frame is known
         # once the next tick comes (it may reach us after them), or the run ends.
         self._undated: list[tuple[int, str, dict[str, Any]]] = []
@@ -790,8 +789,6 @@ class Run(Launcher):
                 return  # out of order (only a receipt time can be): the frame keeps its start
             self._tick_mono.append(mono)
             self._tick_sim.append(t)
-            if self._rt_anchor is None:
-                self._rt_anchor = (mono, t)  # the bus logs' sim time runs from here
             if len(self._tick_mono) > 2 * TICKS_KEPT:
                 del self._tick_mono[:TICKS_KEPT], self._tick_sim[:TICKS_KEPT]
             ready = [u for u in self._undated if u[0] < mono]
@@ -1045,24 +1042,35 @@ class Run(Launcher):
 
     def _write_can(self, channel: str, rows: list[_CanRow]) -> None:
         """The bus log's lines, stamped in sim seconds. Lockstep: the bus time is sim time.
-        Real time: the bus runs on the wall clock from the arbiter's origin, and the world's
-        frames are paced from its first tick on, so a frame at CLOCK_MONOTONIC m is at sim
-        time t0 + (m − m0) × factor after the first tick (t0, sent at m0); frames that reach
-        us before that tick wait for it (a few, at most a frame's worth)."""
+        Real time: the bus runs on the wall clock from the arbiter's origin, and a frame is
+        dated as the estimates are (:meth:`_sim_ns_at`): by the last world tick sent before
+        it, plus the wall time since at the run's factor, within that tick's frame, so the
+        dates follow the world even where it fell behind. A frame therefore waits here
+        until a later tick has reached us (a tick may reach the recorder after the frames it
+        caused): a frame's worth at most; what still waits at the end, see
+        :meth:`_flush_can_pending`."""
         if self.sc.data["run"]["time_mode"] != "realtime":
             self._can_lines(channel, rows, None)
             return
+        origin = self._rt_origin_ns
+        if origin is None and self.run_wall_start:  # no clock origin from the arbiter
+            with self._match_lock:
+                rows = self._can_pending.pop(channel, []) + rows
+            self._can_lines(channel, rows, None)
+            return
         with self._match_lock:
-            anchor = self._rt_anchor
-            # (no clock origin from the arbiter once the run is on: bus times it is)
-            if anchor is None and not (self._rt_origin_ns is None and self.run_wall_start):
-                self._can_pending.setdefault(channel, []).extend(rows)
+            held = self._can_pending.setdefault(channel, [])
+            held.extend(rows)
+            if origin is None or not self._tick_mono:
                 return
-            rows = self._can_pending.pop(channel, []) + rows
-        self._can_lines(channel, rows, anchor)
+            cut = bisect.bisect_left(held, self._tick_mono[-1] - origin, key=lambda r: r[0])
+            ready = held[:cut]
+            del held[:cut]
+            times = [self._sim_ns_at_locked(origin + r[0]) for r in ready]
+        self._can_lines(channel, ready, times)
 
-    def _can_lines(self, channel: str, rows: list[_CanRow],
-                   anchor: tuple[int, int] | None) -> None:
+    def _can_lines(self, channel: str, rows: list[_CanRow], sim_ns: list[int] | None) -> None:
+        """Write rows to the channel's bus log, at ``sim_ns`` (None: at their bus times)."""
         from hil.cli import format_frame_line
         from hil.vcan.wire import (
             FLAG_BRS,
@@ -1073,35 +1081,39 @@ class Run(Launcher):
             FLAG_REMOTE,
         )
 
-        times = [t0 / 1e9 for t0, *_ in rows]  # bus time, where there is no mapping
-        if anchor is not None:
-            for i, (t0, *_) in enumerate(rows):
-                sim = self._bus_sim_ns(t0)
-                if sim is not None:
-                    times[i] = sim / 1e9
+        # (real time: whole µs, down, so that a frame dated at its frame's last ns prints
+        # inside it, not rounded up into the next)
+        times = [r[0] for r in rows] if sim_ns is None else [t // 1000 * 1000 for t in sim_ns]
         self.recorder.can_lines(channel, [format_frame_line(
-            ts, channel, ident, data, dlc, extended=bool(flags & FLAG_EXTENDED),
+            t / 1e9, channel, ident, data, dlc, extended=bool(flags & FLAG_EXTENDED),
             remote=bool(flags & FLAG_REMOTE), fd=bool(flags & FLAG_FD),
             brs=bool(flags & FLAG_BRS), esi=bool(flags & FLAG_ESI),
-            error=bool(flags & FLAG_ERROR)) for ts, (_, ident, data, dlc, flags) in
+            error=bool(flags & FLAG_ERROR)) for t, (_, ident, data, dlc, flags) in
             zip(times, rows, strict=True)])
 
     def _bus_sim_ns(self, bus_ns: int) -> int | None:
-        """Real time: the sim time (ns) of a bus time, as the bus logs have it; None until
-        the world's first tick is known (or without the arbiter's clock origin)."""
-        anchor, origin = self._rt_anchor, self._rt_origin_ns
-        if anchor is None or origin is None:
+        """Real time, for the MCAP recorder: the sim time (ns) of a bus time now, by the
+        ticks that have reached us (a frame after the last of them is placed after it,
+        within its frame); None before the first tick or without the arbiter's origin."""
+        origin = self._rt_origin_ns
+        if origin is None:
             return None
-        f = float(self.sc.data["run"]["realtime_factor"])
-        return round(anchor[1] + (origin - anchor[0] + bus_ns) * f)
+        with self._match_lock:
+            if not self._tick_mono:
+                return None
+            return self._sim_ns_at_locked(origin + bus_ns)
 
     def _flush_can_pending(self) -> None:
-        """At the end: frames still waiting for a first tick that never came, in bus time."""
+        """At the end: the frames still waiting, dated by the last tick (in bus time if
+        none ever came)."""
+        origin = self._rt_origin_ns
         with self._match_lock:
             pending, self._can_pending = self._can_pending, {}
-            anchor = self._rt_anchor
+            dated = {ch: ([self._sim_ns_at_locked(origin + r[0]) for r in rows]
+                          if origin is not None and self._tick_mono else None)
+                     for ch, rows in pending.items()}
         for channel, rows in pending.items():
-            self._can_lines(channel, rows, anchor)
+            self._can_lines(channel, rows, dated[channel])
 
     @staticmethod
     def _signals(message: Any, msg: Any, choices: bool = False) -> dict[str, Any] | None:
@@ -1127,15 +1139,18 @@ class Run(Launcher):
     def _sim_ns_at(self, mono: int) -> int:
         """Real time: the sim time at CLOCK_MONOTONIC ``mono``: that of the last world tick
         sent before it, plus the wall time since then at the run's factor (within that
-        frame)."""
+        frame); before the first tick, the first tick's."""
+        with self._match_lock:
+            return self._sim_ns_at_locked(mono)
+
+    def _sim_ns_at_locked(self, mono: int) -> int:
         run = self.sc.data["run"]
         frame_ns = int(run["frame_ms"]) * 1_000_000
-        with self._match_lock:
-            i = bisect.bisect_right(self._tick_mono, mono) - 1
-            if i < 0:
-                return self._tick_sim[0] if self._tick_sim else 0
-            since = round((mono - self._tick_mono[i]) * float(run["realtime_factor"]))
-            return self._tick_sim[i] + min(since, frame_ns - 1)
+        i = bisect.bisect_right(self._tick_mono, mono) - 1
+        if i < 0:
+            return self._tick_sim[0] if self._tick_sim else 0
+        since = round((mono - self._tick_mono[i]) * float(run["realtime_factor"]))
+        return self._tick_sim[i] + min(since, frame_ns - 1)
 
     def _on_estimates(self, channel: str, msg: Any) -> None:
         # The flight software's own estimates, compared with the truth of that frame.

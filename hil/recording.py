@@ -53,11 +53,12 @@ Times. Every ``log_time`` is simulated time in integer nanoseconds: the message'
 ``sim_time_ns`` where it carries one (all of envsim's messages do), a CAN frame's start
 of frame and a bus event's ``bus_time_ns`` (in lockstep bus time is sim time; in
 real-time mode the bus runs on the arbiter's clock, and the recorder maps it to sim time
-with ``bus_to_sim``, the launcher's mapping from the world's first tick at the run's
-factor, as in the candump logs; the message keeps the bus time); a sample without a time of its
-own (stats, tx batches, control) gets the latest sim time the recorder had seen when it
-arrived. ``publish_time`` is the wall-clock receive time (``time.time_ns()``), for
-latency studies only: nothing is ordered by it.
+with ``bus_to_sim``, the launcher's: by the world's ticks that have reached it when the
+frame is written, so a frame whose tick is still on its way lands at the end of the frame
+before; the message keeps the bus time); a sample without a time of its own (stats, tx
+batches, control) gets the latest sim time the recorder had seen when it arrived.
+``publish_time`` is the wall-clock receive time (``time.time_ns()``), for latency studies
+only: nothing is ordered by it.
 
 Durability. Messages go into zstd-compressed chunks; the writer thread closes a chunk and
 flushes the file at least every ``flush_interval_s`` (1 s) and whenever ``chunk_size``

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import cantools
@@ -44,6 +45,12 @@ def test_campaign_of_two_faults_writes_its_tables(tmp_path: Path,
     # A drop hides the sun record (2 frames a second) from every receiver: on the wire,
     # so not missing from the log, but lost all the same.
     assert int(rows["drop"]["frames_lost"]) >= 12, rows["drop"]
+    # Each run's summary counts its fault once, and the frames a bus fault acted on apart.
+    drop = json.loads((out / "drop" / "summary.json").read_text())
+    assert drop["faults_fired"] == 1
+    assert drop["bus_fault_actions"] == drop["buses"]["sail0"]["frames_dropped"] >= 12
+    dead_s = json.loads((out / "dead" / "summary.json").read_text())
+    assert (dead_s["faults_fired"], dead_s["bus_fault_actions"]) == (1, 0)
     # on target, no turning is commanded: a turning that does not happen goes unseen
     assert rows["no_turn"]["detected"] == "False" and rows["no_turn"]["ticks_lost"] == "0"
     md = (out / "campaign.md").read_text()

@@ -101,3 +101,26 @@ def test_a_tick_without_its_sending_time_is_dated_when_it_reached_the_bench(
         run: Run) -> None:
     run._date_tick(0, None)
     assert len(run._tick_mono) == 1 and run._tick_mono[0] > 0
+
+
+def test_bus_log_frames_are_dated_by_the_ticks_even_where_the_world_fell_behind(
+        run: Run) -> None:
+    written: list[str] = []
+    run.recorder = SimpleNamespace(  # type: ignore[assignment]
+        can_lines=lambda channel, lines: written.extend(lines))
+    ms = 1_000_000
+
+    def frame(mono_ns: int) -> list[tuple[int, int, bytes, int, int]]:
+        return [(mono_ns, 0x010, b"\x00" * 6, 6, 0)]  # bus time = CLOCK_MONOTONIC here
+
+    run._date_tick(0, T0)
+    run._write_can("sail0", frame(T0 + 1 * ms))  # after the last tick we have: it waits
+    assert written == []
+    # The world sends tick 1 40 ms late (it fell behind); a frame 20 ms after tick 1 was
+    # due is still in frame 0: the end of it, not 0.4 s into frame 1 as the schedule says.
+    run._write_can("sail0", frame(T0 + WALL_FRAME + 20 * ms))
+    run._date_tick(SEC, T0 + WALL_FRAME + 40 * ms)
+    run._write_can("sail0", frame(T0 + WALL_FRAME + 41 * ms))  # frame 1's: it waits
+    assert [line.split()[0] for line in written] == ["(0.020000)", "(0.999999)"]
+    run._flush_can_pending()  # the end: what waits is dated by the last tick
+    assert [line.split()[0] for line in written] == ["(0.020000)", "(0.999999)", "(1.020000)"]
