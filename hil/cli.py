@@ -490,10 +490,13 @@ def _render(args: argparse.Namespace) -> int:
                   "board_m, pan_a_deg, pan_b_deg", file=sys.stderr)
             return 2
     try:
-        rendered, common = render(sc, args.sail, args.device, args.at, opts)
+        rendered, common = render(sc, args.sail, args.device, args.at, opts, sys.stderr)
     except HilError as exc:
         print(f"hil render: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("hil render: interrupted, nothing written", file=sys.stderr)
+        return 130
     stem = f"{common['sail']}-{args.device}-{common['sim_time_ns'] // 1_000_000_000}s"
     for path in write(Path(args.out), stem, rendered, common):
         print(path)

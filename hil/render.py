@@ -22,7 +22,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -155,10 +155,19 @@ RENDERERS: dict[str, Renderer] = {
 CARRIER = {"flash": "sunsensor", "stereo-a": "stereo", "stereo-b": "stereo"}
 
 
+# Physics steps advanced between progress lines: about half a second of wall time here.
+PROGRESS_CHUNK_STEPS = 10_000_000
+
+
 def render(sc: Scenario, sail: str, device: str, at_s: float,
-           opts: dict[str, float] | None = None) -> tuple[Rendered, dict[str, Any]]:
+           opts: dict[str, float] | None = None,
+           progress: IO[str] | None = None) -> tuple[Rendered, dict[str, Any]]:
     """Render ``device`` of ``sail`` (name or index) at ``at_s`` sim seconds; ``opts`` are
     the renderer's own settings (the rig's pose for ``stereo-a``/``stereo-b``).
+
+    Advancing the world takes about 1.4 s per simulated year here; when it takes
+    more than one :data:`PROGRESS_CHUNK_STEPS`, a line per tenth of the way goes to
+    ``progress`` (if given), and Ctrl-C stops it between chunks.
 
     Returns the image and the sidecar's common part (sail, device, time, body state).
     """
@@ -182,8 +191,8 @@ def render(sc: Scenario, sail: str, device: str, at_s: float,
     if not (math.isfinite(at_s) and at_s >= 0.0):
         raise RenderError(f"--at {at_s!r}: expected sim seconds ≥ 0")
     world = World(WorldConfig.from_dict(world_config(sc, "render", "")))
-    steps = round(at_s * NS_PER_S) // world.sim.dt_ns
-    world.sim.step(int(steps))
+    steps = int(round(at_s * NS_PER_S) // world.sim.dt_ns)
+    _advance(world, steps, progress)
     seed = int(sc.data["run"]["seed"])
     rng = np.random.default_rng([seed, i, world.t_ns])  # one image, one stream: reproducible
     out = RENDERERS[device](world, i, rng, dict(opts or {}))
@@ -199,6 +208,24 @@ def render(sc: Scenario, sail: str, device: str, at_s: float,
         "note": "physics only: no flight software ran, the attitude is the scenario's",
     }
     return out, common
+
+
+def _advance(world: World, steps: int, progress: IO[str] | None) -> None:
+    """Step the world's physics ``steps`` times, in chunks, reporting each tenth."""
+    if steps <= PROGRESS_CHUNK_STEPS or progress is None:
+        world.sim.step(steps)
+        return
+    done, shown = 0, 0
+    while done < steps:
+        n = min(PROGRESS_CHUNK_STEPS, steps - done)
+        world.sim.step(n)
+        done += n
+        tenth = done * 10 // steps
+        if tenth > shown:
+            shown = tenth
+            print(f"hil render: advancing the world: {world.t_ns / NS_PER_S:.0f} of "
+                  f"{steps * world.sim.dt_ns / NS_PER_S:.0f} sim s ({10 * tenth}%)",
+                  file=progress, flush=True)
 
 
 def write(out_dir: Path, stem: str, rendered: Rendered, common: dict[str, Any]) -> list[Path]:

@@ -94,3 +94,22 @@ def test_stereo_camera_sees_the_ball_at_the_size_its_distance_gives(tmp_path: Pa
     ys, xs = np.nonzero(lit)
     assert xs.mean() == pytest.approx(319.5, abs=0.5) and ys.mean() == pytest.approx(239.5,
                                                                                     abs=0.5)
+
+
+def test_a_long_advance_shows_progress_and_lands_where_one_step_call_does(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    import hil.render as render_mod
+    from hil.scenario import load
+
+    whole, common = render_mod.render(load(DEMO, []), "0", "sunsensor", 5000.0)  # one call
+    monkeypatch.setattr(render_mod, "PROGRESS_CHUNK_STEPS", 700)  # 5000 steps: 8 chunks
+    assert main(["render", DEMO, "--sail", "0", "--device", "sunsensor", "--at", "5000",
+                 "--out", str(tmp_path)]) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "advancing" in ln]
+    assert len(lines) == 8 and lines[-1].endswith("5000 of 5000 sim s (100%)")
+    meta = json.loads((tmp_path / "slow-sunsensor-5000s.json").read_text())
+    # Chunked stepping is the same arithmetic: the same state and image, to the bit.
+    assert meta["pos_m"] == [float(v) for v in common["pos_m"]]
+    img = cv2.imread(str(tmp_path / meta["image"]), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(img, whole.image)
