@@ -36,7 +36,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, ClassVar
 
-from hil.scenario import ScenarioError
+from hil.scenario import ScenarioError, unknown_field
 
 NS = 1_000_000_000
 WIRE_SCHEMA = 1
@@ -342,7 +342,7 @@ def from_table(table: Mapping[str, Any], *, source: str = "<fault>", path: str =
     known = set(_TIME_FIELDS) | set(_PARAM_FIELDS)
     unknown = sorted(set(t) - known)
     if unknown:
-        raise err(unknown[0], f"unknown field; expected one of: {', '.join(sorted(known))}")
+        raise err(unknown[0], unknown_field(unknown[0], known))
     # The target: a bus fault names its bus, the others their sail.
     name_field = "bus" if fam is BusFault else "sail"
     other = "sail" if fam is BusFault else "bus"

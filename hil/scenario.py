@@ -31,10 +31,11 @@ Sections::
 from __future__ import annotations
 
 import copy
+import difflib
 import math
 import re
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
@@ -318,6 +319,15 @@ def _type_name(value: Any) -> str:
             list: "a list", dict: "a table"}.get(type(value), type(value).__name__)
 
 
+def unknown_field(name: str, known: Iterable[str]) -> str:
+    """The message for an unknown field: the nearest known name if one is close (a typo),
+    then every known name."""
+    names = sorted(known)
+    near = difflib.get_close_matches(name, names, n=1, cutoff=0.75)
+    hint = f"did you mean {near[0]!r}? " if near else ""
+    return f"unknown field; {hint}expected one of: {', '.join(names)}"
+
+
 def _validate(source: str, path: str, schema: Any, value: Any) -> Any:
     if isinstance(schema, dict):
         if not isinstance(value, Mapping):
@@ -326,7 +336,7 @@ def _validate(source: str, path: str, schema: Any, value: Any) -> Any:
         if unknown:
             raise ScenarioError(
                 source, f"{path}.{unknown[0]}" if path else unknown[0],
-                f"unknown field; expected one of: {', '.join(sorted(schema))}",
+                unknown_field(unknown[0], schema),
             )
         out = {}
         for key, sub in schema.items():
