@@ -159,12 +159,50 @@ def _add_bus_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, help="short for --endpoint tcp/127.0.0.1:PORT")
     p.add_argument("--run", help="run id (else CAN_CONFIG, $ANTS_HIL_RUN, or 'dev')")
     p.add_argument("--node", help="node name on the bus (default: generated)")
+    p.add_argument("--from", dest="run_dir", metavar="RUN_DIR",
+                   help="the bus of a `hil run` that is going on: its endpoint and run id "
+                   "from RUN_DIR/events.jsonl")
+
+
+def live_bus_address(run_dir: str) -> tuple[str, str]:
+    """``(endpoint, run id)`` of the arbiter of a run that is going on, from its folder's
+    ``events.jsonl`` (the last ``arbiter_ready``); :class:`ConfigError` saying why not."""
+    import json
+    from pathlib import Path
+
+    events = Path(run_dir) / "events.jsonl"
+    if not events.is_file():
+        raise ConfigError(f"--from {run_dir}: no events.jsonl there; give the folder "
+                          "`hil run` is writing (its --out)")
+    ready: dict[str, Any] | None = None
+    ended = False
+    with events.open() as f:
+        for line in f:
+            try:
+                ev = json.loads(line)
+            except ValueError:
+                continue  # a line the launcher is still writing
+            if ev.get("event") == "arbiter_ready":
+                ready = ev
+            ended = ended or ev.get("event") == "run_end"
+    if ready is None:
+        raise ConfigError(f"--from {run_dir}: its bus arbiter is not up yet (no arbiter_ready "
+                          "in events.jsonl)")
+    if ended:
+        raise ConfigError(f"--from {run_dir}: that run has ended; its frames are in "
+                          f"{Path(run_dir) / 'can'}/<sail>.log")
+    return str(ready["endpoint"]), str(ready["run"])
 
 
 def _open_bus(args: argparse.Namespace, **extra: Any) -> can.BusABC:
     """A hil bus from the options given, the rest from CAN_CONFIG / config files / env."""
     kwargs: dict[str, Any] = {k: getattr(args, k) for k in ("endpoint", "port", "run", "node")
                               if getattr(args, k) is not None}
+    if getattr(args, "run_dir", None):
+        if {"endpoint", "port", "run"} & set(kwargs):
+            raise ConfigError("--from takes the endpoint and run id from the run folder: "
+                              "give it without --endpoint, --port and --run")
+        kwargs["endpoint"], kwargs["run"] = live_bus_address(args.run_dir)
     return can.Bus(interface="hil", channel=args.channel, **kwargs, **extra)
 
 

@@ -209,6 +209,22 @@ def test_a_killed_process_is_reported_and_nothing_is_left_behind(hil_bench) -> N
     assert not any(_alive(p) for p in [*pids, bench.run.arbiter.pid])
 
 
+def test_candump_from_a_run_folder_watches_the_live_bus(hil_bench) -> None:  # type: ignore[no-untyped-def]
+    bench: Bench = hil_bench(SINGLE, "run.duration_s=100000")
+    bench.await_telemetry(lambda t: t.sim_time_s >= 5, within_sim_s=30)
+    cmd = [sys.executable, "-m", "hil.cli", "candump", "sail0", "--from", str(bench.run.out)]
+    r = subprocess.run([*cmd, "-n", "26"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    ids = [ln.split()[2].split("#")[0] for ln in r.stdout.splitlines()]
+    # 26 frames in a row of the ICD's 13 a second: each of the 13 ids twice.
+    assert len(ids) == 26 and len(set(ids)) == 13
+    assert all(ids.count(i) == 2 for i in ids)
+    bench.stop()
+    bench.wait_done()
+    r = subprocess.run([*cmd, "-n", "1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "that run has ended" in r.stderr
+
+
 @pytest.mark.parametrize("to_group", [False, True], ids=["launcher", "terminal"])
 def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path, to_group: bool) -> None:
     # "terminal": a Ctrl-C on a terminal reaches the whole foreground process group, the
