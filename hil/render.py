@@ -11,7 +11,10 @@ dark level to the brightest pixel is written for eyes.
 Renderers are found by device name in :data:`RENDERERS`; ``flash`` is the sun sensor's
 flash mode (every LED of every other sail lit, since no flight software runs);
 ``stereo-a`` and ``stereo-b`` are the rig's cameras at its power-on pose (board at 0°,
-pans 0, 1 m: both look along body +y, in the sail's plane), or the pose ``--pose`` gives.
+pans 0, 1 m: both look along body +y, in the sail's plane), or the pose ``--pose`` gives;
+``shutter`` is the sail's receive camera on the nearest other sail's shutter box in sight,
+one frame of a checkerboard pattern. Devices with no image of their own are named in
+:data:`NO_IMAGE` with where to look instead.
 """
 
 from __future__ import annotations
@@ -144,12 +147,74 @@ def _stereo(world: World, i: int, rng: np.random.Generator, opts: dict[str, floa
     })
 
 
+def _shutter(world: World, i: int, rng: np.random.Generator, opts: dict[str, float]
+             ) -> Rendered:
+    """One frame of sail ``i``'s receive camera on the nearest other sail's shutter box in
+    sight, every other shutter open (a checkerboard, top-left open), at the geometry of
+    the moment: distance, view angle and sunlight as the bulk link of a run has them."""
+    from envsim.bulklink import RECEIVE_FOCAL_PX, box_view
+    from envsim.optical import OpticalBody, inertial_from_body
+    from envsim.render.shutter import (
+        default_receive_camera,
+        render_shutter_frames,
+        shutter_footprints,
+        window_px_for,
+    )
+
+    st = world.sim.state
+    bank = world.shutter_link.bank
+    found, why = [], []
+    for j, spec in enumerate(world.cfg.sails):
+        if j == i or "shutter" not in spec.devices:
+            continue
+        face = inertial_from_body(OpticalBody.from_arrays(st.pos_m[j], st.attitude[j]))[:, 2]
+        view = box_view(st.pos_m[j], face, st.pos_m[i], world.irradiance_w_m2(j))
+        if view is None:
+            why.append(f"{spec.name}'s box faces away from it or is unlit")
+        else:
+            found.append((view.distance_m, spec.name, view))
+    if not found:
+        names = world.cfg.sails[i].name
+        raise RenderError(f"--device shutter: no other sail's shutter box in sight of {names!r}"
+                          + (f" ({'; '.join(why)})" if why else
+                             " (no other sail carries a shutter bank)"))
+    _, sender, view = min(found, key=lambda f: f[0])
+    cam = default_receive_camera(window_px_for(view, bank, RECEIVE_FOCAL_PX))
+    fp = shutter_footprints(view, bank, cam)
+    open_ = np.array([(k // bank.cols + k % bank.cols) % 2 == 0 for k in range(bank.shutters)],
+                     np.float64)
+    frames = render_shutter_frames(fp, open_[None, :], cam, rng)
+    return Rendered(frames.images[0], cam.params.bit_depth, {
+        "sender": sender,
+        "pattern": "checkerboard: shutter k (row k // cols, column k % cols) open when "
+                   "row + column is even",
+        "view": view,
+        "shutters": [{"index": k, "row": k // bank.cols, "col": k % bank.cols,
+                      "open": bool(open_[k]), "centre_px": fp.centres_px[k],
+                      "electrons_open": fp.electrons_open[k]} for k in range(bank.shutters)],
+        "pitch_px": fp.pitch_px,
+        "radiance_open_w_m2_sr": fp.radiance_open_w_m2_sr,
+        "saturated_px": frames.truth.saturated_px[0],
+        "bank": bank,
+        "camera": cam,
+    })
+
+
 Renderer = Callable[[World, int, np.random.Generator, dict[str, float]], Rendered]
 RENDERERS: dict[str, Renderer] = {
     "sunsensor": _sunsensor,
     "flash": _flash,
     "stereo-a": lambda w, i, rng, opts: _stereo(w, i, rng, opts, 0),
     "stereo-b": lambda w, i, rng, opts: _stereo(w, i, rng, opts, 1),
+    "shutter": _shutter,
+}
+# Devices that make no image of their own, and where to look instead.
+NO_IMAGE = {
+    "stereo": "the rig has two cameras: --device stereo-a or stereo-b",
+    "led": "an LED array makes no image; its flashes show in the other sails' sun sensors: "
+           "--device flash on one of them",
+    "actuator": "the attitude actuator makes no image",
+    "clock": "the sail clock makes no image",
 }
 # Renderers of a device's other mode or part: the device the sail must carry.
 CARRIER = {"flash": "sunsensor", "stereo-a": "stereo", "stereo-b": "stereo"}
@@ -183,7 +248,8 @@ def render(sc: Scenario, sail: str, device: str, at_s: float,
     i = names.index(sail)
     kinds = tuple(sc.sails[i]["devices"])
     if device not in RENDERERS:
-        raise RenderError(f"--device {device!r}: no renderer; expected one of "
+        hint = f"{NO_IMAGE[device]}; " if device in NO_IMAGE else ""
+        raise RenderError(f"--device {device!r}: no renderer; {hint}expected one of "
                           f"{', '.join(sorted(RENDERERS))}")
     if CARRIER.get(device, device) not in kinds:
         raise RenderError(f"--device {device!r}: sail {sail!r} does not carry it (its devices: "

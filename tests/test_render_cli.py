@@ -113,3 +113,46 @@ def test_a_long_advance_shows_progress_and_lands_where_one_step_call_does(
     assert meta["pos_m"] == [float(v) for v in common["pos_m"]]
     img = cv2.imread(str(tmp_path / meta["image"]), cv2.IMREAD_UNCHANGED)
     assert np.array_equal(img, whole.image)
+
+
+BULK = str(ROOT / "scenarios" / "bulk-link.toml")
+
+
+def test_shutter_frame_shows_the_checkerboard_foreshortened_as_the_view_angle_says(
+        tmp_path: Path) -> None:
+    assert main(["render", BULK, "--sail", "messenger", "--device", "shutter", "--at", "10",
+                 "--out", str(tmp_path)]) == 0
+    meta = json.loads((tmp_path / "messenger-shutter-10s.json").read_text())
+    t = meta["truth"]
+    # Independent geometry: both sails hold θ = −35.3°, the messenger 1 km ahead along the
+    # orbit, so it looks at the worker's box 90° − 35.3° off its face, the sun 35.3° off it.
+    assert t["sender"] == "worker"
+    assert t["view"]["distance_m"] == pytest.approx(1000.0, abs=1.0)
+    assert t["view"]["view_angle_deg"] == pytest.approx(54.7, abs=0.01)
+    assert t["view"]["sun_incidence_deg"] == pytest.approx(35.3, abs=0.01)
+    # Pitch on the detector: 0.10 m × 36 000 px / 1 km, foreshortened by cos 54.7° across.
+    along = 0.10 * 36_000.0 / 1000.0
+    grid = np.array([s["centre_px"] for s in t["shutters"]]).reshape(8, 8, 2)  # row, col
+    across = np.linalg.norm(np.diff(grid, axis=1), axis=2).mean()
+    down = np.linalg.norm(np.diff(grid, axis=0), axis=2).mean()
+    assert across == pytest.approx(along * math.cos(math.radians(54.7)), rel=1e-3)
+    assert down == pytest.approx(along, rel=1e-3)
+    # The image: every open shutter's pixel brighter than every closed one's.
+    img = cv2.imread(str(tmp_path / meta["image"]), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    assert meta["bit_depth"] == 12 and img.max() < 4096
+
+    dn = [float(img[round(s["centre_px"][1]), round(s["centre_px"][0])]) for s in t["shutters"]]
+    lit = [v for v, s in zip(dn, t["shutters"], strict=True) if s["open"]]
+    dark = [v for v, s in zip(dn, t["shutters"], strict=True) if not s["open"]]
+    assert len(lit) == len(dark) == 32 and min(lit) > max(dark)
+
+
+def test_shutter_with_no_box_in_sight_and_imageless_devices_say_where_to_look(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # From the worker, the messenger's box faces away (both faces look back along -y).
+    assert main(["render", BULK, "--sail", "worker", "--device", "shutter", "--at", "10",
+                 "--out", str(tmp_path)]) == 2
+    assert "messenger's box faces away" in capsys.readouterr().err
+    assert main(["render", BULK, "--sail", "worker", "--device", "led", "--at", "1",
+                 "--out", str(tmp_path)]) == 2
+    assert "--device flash" in capsys.readouterr().err
