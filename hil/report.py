@@ -211,17 +211,28 @@ def _is_float(s: str) -> bool:
     return True
 
 
+def _cut_short(text: str, n: int, lines: list[str]) -> bool:
+    """Whether line ``n`` (1-based) of ``lines`` is the half-written end of a file whose
+    writer was stopped mid-line: the last line, with no newline after it."""
+    return n == len(lines) and bool(text) and not text.endswith("\n")
+
+
 def _load_events(path: Path, notes: list[str]) -> list[dict[str, Any]]:
     if not path.exists():
         notes.append(f"{path.name} is missing: no process events shown")
         return []
     out = []
-    for n, line in enumerate(_read_text(path).splitlines(), start=1):
+    text = _read_text(path)
+    lines = text.splitlines()
+    for n, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         try:
             rec = json.loads(line)
         except json.JSONDecodeError as exc:
+            if _cut_short(text, n, lines):
+                notes.append(f"{path.name}: the last line ({n}) is incomplete and was ignored")
+                continue
             raise ReportError(f"{path}: line {n} is not JSON ({exc.msg})") from None
         if not isinstance(rec, dict) or "event" not in rec:
             raise ReportError(f"{path}: line {n} is not an event object with an 'event' field")
@@ -254,14 +265,19 @@ def parse_candump_line(line: str) -> CanFrame:
                     error_state_indicator=m.error_state_indicator)
 
 
-def _load_candump(path: Path) -> list[CanFrame]:
+def _load_candump(path: Path, notes: list[str]) -> list[CanFrame]:
     frames = []
-    for n, line in enumerate(_read_text(path).splitlines(), start=1):
+    text = _read_text(path)
+    lines = text.splitlines()
+    for n, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         try:
             frames.append(parse_candump_line(line))
         except ValueError as exc:
+            if _cut_short(text, n, lines):
+                notes.append(f"{path.name}: the last line ({n}) is incomplete and was ignored")
+                continue
             raise ReportError(f"{path}: line {n} is not a candump log line ({exc}): "
                               f"{line[:80]!r}") from None
     return frames
@@ -277,19 +293,29 @@ def load_run(run_dir: Path) -> RunData:
         raise ReportError(f"{run_dir}: no such run folder")
     notes: list[str] = []
     scenario = _load_scenario(run_dir / "scenario.toml")
-    summary = _load_summary(run_dir / "summary.json")
+    if (run_dir / "summary.json").exists() or not (run_dir / "telemetry.csv").exists():
+        summary = _load_summary(run_dir / "summary.json")
+    else:  # the launcher died before its summary (SIGKILL, power): report what was written
+        summary = {"outcome": "unfinished",
+                   "failure": "no summary.json: the launcher ended without writing it "
+                              "(killed?); the sim time is the last tick in telemetry.csv"}
+        notes.append("summary.json is missing (the launcher did not finish): the run's "
+                     "figures are left out; telemetry, bus logs and events are complete up "
+                     "to where it stopped")
     bodies, groups = _load_telemetry(run_dir / "telemetry.csv", notes)
     events = _load_events(run_dir / "events.jsonl", notes)
     frames: dict[str, list[CanFrame]] = {}
     for sail in scenario.get("sail", []):
         p = run_dir / "can" / f"{sail['name']}.log"
         if p.exists():
-            frames[sail["name"]] = _load_candump(p)
+            frames[sail["name"]] = _load_candump(p, notes)
         else:
             notes.append(f"can/{sail['name']}.log is missing: no estimates, bus load or "
                          f"detection marks for {sail['name']}")
     ticks = np.unique(np.concatenate([b["sim_time_ns"] for b in bodies.values()])) \
         if bodies else np.zeros(0, dtype=np.int64)
+    if summary.get("outcome") == "unfinished" and len(ticks):
+        summary["sim_seconds"] = float(ticks[-1]) / 1e9  # the last tick telemetry holds
     return RunData(run_dir, scenario, summary, bodies, ticks, groups, events, frames, notes)
 
 

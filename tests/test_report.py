@@ -369,9 +369,6 @@ def test_without_an_encoder_the_animation_is_a_gif(synthetic: Path, tmp_path: Pa
 
 
 def _corrupt(kind: str, run: Path) -> str:
-    if kind == "no-summary":
-        (run / "summary.json").unlink()
-        return "summary.json: missing"
     if kind == "summary-json":
         (run / "summary.json").write_text('{"outcome": "finished", ')
         return "summary.json: not valid JSON"
@@ -395,7 +392,7 @@ def _corrupt(kind: str, run: Path) -> str:
     return "scenario.toml: not valid TOML"
 
 
-@pytest.mark.parametrize("kind", ["no-summary", "summary-json", "telemetry-number",
+@pytest.mark.parametrize("kind", ["summary-json", "telemetry-number",
                                   "telemetry-header", "candump", "events", "scenario"])
 def test_a_corrupt_run_folder_exits_2_naming_the_file(synthetic: Path, tmp_path: Path,
                                                       kind: str,
@@ -409,6 +406,31 @@ def test_a_corrupt_run_folder_exits_2_naming_the_file(synthetic: Path, tmp_path:
     err = capsys.readouterr().err
     assert fragment in err and "Traceback" not in err
     assert not (run / "report.html").exists()
+
+
+def test_a_run_whose_launcher_was_killed_is_reported_up_to_where_it_stopped(
+        synthetic: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # SIGKILL leaves no summary.json and may cut each file in the middle of a line.
+    run = tmp_path / "run"
+    shutil.copytree(synthetic, run, ignore=shutil.ignore_patterns("report*"))
+    (run / "summary.json").unlink()
+    for name in ("telemetry.csv", "events.jsonl", "can/a.log"):
+        text = (run / name).read_text()
+        (run / name).write_text(text[: text.rstrip("\n").rfind("\n") + 8])  # 7 chars on
+    rd = load_run(run)
+    assert rd.summary["outcome"] == "unfinished"
+    last_tick = max(int(ln.split(",")[0]) for ln in
+                    (run / "telemetry.csv").read_text().splitlines()[1:-1])
+    assert rd.summary["sim_seconds"] == last_tick / 1e9
+    assert any("summary.json is missing" in n for n in rd.notes)
+    assert sum("incomplete and was ignored" in n for n in rd.notes) == 3
+    assert cli.main(["report", str(run), "--no-animation"]) == 0
+    assert "unfinished" in (run / "report.html").read_text()
+    assert "Traceback" not in capsys.readouterr().err
+    # Without telemetry too there is nothing to report: still a clear refusal.
+    (run / "telemetry.csv").unlink()
+    with pytest.raises(ReportError, match=re.escape("summary.json: missing")):
+        load_run(run)
 
 
 def test_the_cli_end_to_end_reports_a_missing_folder_without_a_traceback(tmp_path: Path) -> None:
