@@ -175,7 +175,7 @@ def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
     log.write(f"hil campaign: reference run, then {len(entries)} faults on {sail['name']} "
               f"({start_s:g} … {start_s + fault_s:g} s of {duration_s:g} s)\n")
     ref_dir = out / "reference"
-    Run(with_fault(base, None), ref_dir, progress=_Quiet()).execute()
+    _execute(Run(with_fault(base, None), ref_dir, progress=_Quiet()))
     ref = _analyse(ref_dir, sail["name"], start_s, frame_ns, duration_s)
     if ref["mode_before"] in ("SEARCH", "BOOT", "WAIT", "EDGE_ON"):
         log.write(f"hil campaign: warning: without faults {sail['name']} is in "
@@ -184,8 +184,15 @@ def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
                   "and turnings (start it facing the sun: --set sail.0.theta_deg=-20)\n")
     rows: list[Row] = []
     for i, e in enumerate(entries, 1):
-        rows.append(_one(base, e, out, sail["name"], start_s, fault_s, duration_s, frame_ns,
-                         ref))
+        try:
+            rows.append(_one(base, e, out, sail["name"], start_s, fault_s, duration_s,
+                             frame_ns, ref))
+        except KeyboardInterrupt:
+            write_tables(out, rows)
+            log.write(f"hil campaign: interrupted during {e.name!r}; the {len(rows)} of "
+                      f"{len(entries)} faults done are in {out / 'campaign.md'}\n")
+            raise
+        write_tables(out, rows)  # after every fault: a campaign cut short keeps its rows
         r = rows[-1]
         how = ", ".join(x for x in (r.mode_during if r.mode_during != r.mode_before else "",
                                     r.health) if x)
@@ -210,7 +217,7 @@ def _one(base: Scenario, e: CatalogueEntry, out: Path, sail: str, start_s: float
     sc = with_fault(base, table)
     run_dir = out / e.name
     w0 = time.monotonic()
-    Run(sc, run_dir, progress=_Quiet()).execute()
+    _execute(Run(sc, run_dir, progress=_Quiet()))
     a = _analyse(run_dir, sail, start_s, frame_ns, duration_s)
     lost, added, by_id = compare_frames(ref["frames"], a["frames"])
     return Row(e.name, e.table["kind"], a["outcome"], a["detected"], a["detection_s"],
@@ -219,14 +226,25 @@ def _one(base: Scenario, e: CatalogueEntry, out: Path, sail: str, start_s: float
                round(time.monotonic() - w0, 1))
 
 
+def _execute(run: Run) -> None:
+    """Run one short run; a Ctrl-C (or SIGTERM) during it, which the run takes as its own
+    stop, stops the campaign too (KeyboardInterrupt), not just that run."""
+    run.execute()
+    if run.stop_requested.is_set():
+        raise KeyboardInterrupt
+
+
 def write_tables(out: Path, rows: list[Row]) -> None:
-    """``campaign.csv`` and ``campaign.md``."""
+    """``campaign.csv`` and ``campaign.md``, each written whole to a temporary file and
+    renamed, so a reader (or a kill) never sees half a table."""
     cols = list(Row.__dataclass_fields__)
-    with (out / "campaign.csv").open("w", newline="") as fh:
+    tmp = out / "campaign.csv.tmp"
+    with tmp.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols)
         w.writeheader()
         for r in rows:
             w.writerow(asdict(r))
+    tmp.replace(out / "campaign.csv")
     lines = ["| fault | detected | detection (sim s) | mode | health | recovered | "
              "frames lost | frames added | ticks lost | run |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -237,7 +255,9 @@ def write_tables(out: Path, rows: list[Row]) -> None:
             f"{r.mode_before} → {r.mode_during} | {r.health or '—'} | "
             f"{'—' if r.recovered is None else ('yes' if r.recovered else 'no')} | "
             f"{r.frames_lost} | {r.frames_added} | {r.ticks_lost} | {r.outcome} |")
-    (out / "campaign.md").write_text("\n".join(lines) + "\n")
+    tmp = out / "campaign.md.tmp"
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(out / "campaign.md")
 
 
 class _Quiet:

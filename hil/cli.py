@@ -442,7 +442,10 @@ def _run(args: argparse.Namespace) -> int:
         theta = (f"θ {fin['theta_deg']:+.2f}°" if "theta_deg" in fin
                  else "no telemetry of it")
         print(f"  {sail}: {theta}{where}; {own}", file=sys.stderr)
-    if not args.no_report and sc.data["outputs"].get("report", True):
+    if not args.no_report and sc.data["outputs"].get("report", True) \
+            and not run.summary.get("frames"):
+        print("hil run: no report: the run ended before its first frame", file=sys.stderr)
+    elif not args.no_report and sc.data["outputs"].get("report", True):
         # A failed run's report is the most useful one; a report error never changes the
         # run's status.
         from hil.report import build_report
@@ -486,6 +489,8 @@ def _campaign(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"hil campaign: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        return 130  # what was done is written; run_campaign said where
     return 0
 
 

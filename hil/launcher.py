@@ -1445,8 +1445,12 @@ class Run(Launcher):
                 for s in subs:
                     s.undeclare()
         except RunError as exc:
-            self.outcome, self.failure = "failed", str(exc)
-            self.events("run_failed", reason=str(exc))
+            if self.stop_requested.is_set() and not self.failure:  # Ctrl-C while starting
+                self.outcome, self.failure = "interrupted", str(exc)
+                self.events("interrupted")
+            else:
+                self.outcome, self.failure = "failed", str(exc)
+                self.events("run_failed", reason=str(exc))
         finally:
             if not self.wall_end:
                 self.wall_end = time.monotonic()
@@ -1511,11 +1515,14 @@ class Run(Launcher):
                 if not missing and fsw_up == fsw_channels:
                     return
                 dead = self._dead_child()
+                if dead is not None and dead.exit_code in STOPPED_EXIT_CODES:
+                    # Ctrl-C on a terminal reaches the children too (see the run loop).
+                    cond.wait(STOP_GRACE_S / 10)
+                if self.stop_requested.is_set():
+                    raise RunError("stopped by the user while starting")
                 if dead is not None:
                     self._report_dead(dead)
                     raise RunError(self.failure or "a process died while starting")
-                if self.stop_requested.is_set():
-                    raise RunError("stopped by the user while starting")
                 if time.monotonic() > deadline:
                     raise RunError(f"processes not up after {START_TIMEOUT_S:.0f} s: "
                                    f"{sorted(missing) + sorted(fsw_channels - fsw_up)}")

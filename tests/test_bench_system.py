@@ -225,8 +225,10 @@ def test_candump_from_a_run_folder_watches_the_live_bus(hil_bench) -> None:  # t
     assert r.returncode == 2 and "that run has ended" in r.stderr
 
 
-@pytest.mark.parametrize("to_group", [False, True], ids=["launcher", "terminal"])
-def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path, to_group: bool) -> None:
+@pytest.mark.parametrize(("to_group", "when"), [(False, "run_start"), (True, "run_start"),
+                                               (True, "process_start")],
+                         ids=["launcher", "terminal", "terminal-while-starting"])
+def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path, to_group: bool, when: str) -> None:
     # "terminal": a Ctrl-C on a terminal reaches the whole foreground process group, the
     # children with the launcher; a child that stopped for it is no process death.
     out = tmp_path / "run"
@@ -241,7 +243,7 @@ def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path, to_group: bool) -> None:
         while deadline_lines == 0:
             if proc.poll() is not None:
                 pytest.fail(f"hil run ended early: {proc.stderr.read() if proc.stderr else ''}")
-            if events.exists() and "run_start" in events.read_text():
+            if events.exists() and f'"{when}"' in events.read_text():
                 deadline_lines = 1
             else:
                 with contextlib.suppress(subprocess.TimeoutExpired):
@@ -258,8 +260,10 @@ def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path, to_group: bool) -> None:
     assert proc.returncode == 1
     summary = json.loads((out / "summary.json").read_text())
     assert summary["outcome"] == "interrupted"
+    if when == "process_start":  # the first device is up, the others are still coming
+        assert summary["failure"] == "stopped by the user while starting"
     assert not any(_alive(p["pid"]) for p in summary["processes"])
-    assert "Ctrl-C" in err
+    assert "stopped by the user" in err
 
 
 @pytest.mark.parametrize(

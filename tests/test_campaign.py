@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
+import sys
+import time
 from pathlib import Path
 
 import cantools
@@ -55,6 +58,30 @@ def test_campaign_of_two_faults_writes_its_tables(tmp_path: Path,
     assert rows["no_turn"]["detected"] == "False" and rows["no_turn"]["ticks_lost"] == "0"
     md = (out / "campaign.md").read_text()
     assert md.startswith("| fault | detected |") and "| dead | yes |" in md
+
+
+def test_ctrl_c_stops_the_whole_campaign_and_keeps_the_faults_done(spawn, tmp_path: Path
+                                                                    ) -> None:  # type: ignore[no-untyped-def]
+    out = tmp_path / "camp"
+    child = spawn(sys.executable, "-m", "hil", "campaign", "scenarios/single-sail.toml",
+                  "--faults", "drop,corrupt,delay", "--out", str(out),
+                  "--set", "sail.0.theta_deg=-20", "--duration-s", "300", stderr_lines=True)
+    assert child.err is not None
+    child.err.wait_for("[ 1/3] drop", 120)
+    # The table so far is on disk before the next fault's run ends.
+    assert [r["fault"] for r in csv.DictReader((out / "campaign.csv").open())] == ["drop"]
+    events = out / "corrupt" / "events.jsonl"  # the next run says when it has started
+    deadline = time.monotonic() + 120
+    while not (events.exists() and '"run_start"' in events.read_text()):
+        assert time.monotonic() < deadline and child.proc.poll() is None
+        time.sleep(0.05)  # polling the run's own record of its start, not a guess
+    child.proc.send_signal(signal.SIGINT)  # during corrupt's 300-s run
+    assert child.wait_exit(60) == 130
+    assert "interrupted during 'corrupt'" in child.err.wait_for("hil campaign: interrupted", 5)
+    rows = [r["fault"] for r in csv.DictReader((out / "campaign.csv").open())]
+    assert rows == ["drop"] and not (out / "delay").exists()  # no further fault was run
+    corrupt = json.loads((out / "corrupt" / "summary.json").read_text())
+    assert corrupt["outcome"] == "interrupted"
 
 
 def test_campaign_refuses_an_unknown_fault(tmp_path: Path,
