@@ -175,7 +175,11 @@ def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
     log.write(f"hil campaign: reference run, then {len(entries)} faults on {sail['name']} "
               f"({start_s:g} … {start_s + fault_s:g} s of {duration_s:g} s)\n")
     ref_dir = out / "reference"
-    _execute(Run(with_fault(base, None), ref_dir, progress=_Quiet()))
+    try:
+        _execute(Run(with_fault(base, None), ref_dir, progress=_Quiet()))
+    except KeyboardInterrupt:
+        log.write("hil campaign: interrupted during the reference run; no fault was run\n")
+        raise
     ref = _analyse(ref_dir, sail["name"], start_s, frame_ns, duration_s)
     if ref["mode_before"] in ("SEARCH", "BOOT", "WAIT", "EDGE_ON"):
         log.write(f"hil campaign: warning: without faults {sail['name']} is in "

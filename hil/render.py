@@ -174,8 +174,8 @@ def _shutter(world: World, i: int, rng: np.random.Generator, opts: dict[str, flo
         else:
             found.append((view.distance_m, spec.name, view))
     if not found:
-        names = world.cfg.sails[i].name
-        raise RenderError(f"--device shutter: no other sail's shutter box in sight of {names!r}"
+        me = world.cfg.sails[i].name
+        raise RenderError(f"--device shutter: no other sail's shutter box in sight of {me!r}"
                           + (f" ({'; '.join(why)})" if why else
                              " (no other sail carries a shutter bank)"))
     _, sender, view = min(found, key=lambda f: f[0])
@@ -230,9 +230,9 @@ def render(sc: Scenario, sail: str, device: str, at_s: float,
     """Render ``device`` of ``sail`` (name or index) at ``at_s`` sim seconds; ``opts`` are
     the renderer's own settings (the rig's pose for ``stereo-a``/``stereo-b``).
 
-    Advancing the world takes about 1.4 s per simulated year here; when it takes
-    more than one :data:`PROGRESS_CHUNK_STEPS`, a line per tenth of the way goes to
-    ``progress`` (if given), and Ctrl-C stops it between chunks.
+    Advancing the world takes about 1.4 s per simulated year here. It goes in chunks of
+    :data:`PROGRESS_CHUNK_STEPS`, between which Ctrl-C stops it; when there are several,
+    a line per tenth of the way goes to ``progress`` (if given).
 
     Returns the image and the sidecar's common part (sail, device, time, body state).
     """
@@ -277,17 +277,15 @@ def render(sc: Scenario, sail: str, device: str, at_s: float,
 
 
 def _advance(world: World, steps: int, progress: IO[str] | None) -> None:
-    """Step the world's physics ``steps`` times, in chunks, reporting each tenth."""
-    if steps <= PROGRESS_CHUNK_STEPS or progress is None:
-        world.sim.step(steps)
-        return
+    """Step the world's physics ``steps`` times, in chunks (so that Ctrl-C gets in),
+    reporting each tenth to ``progress`` when there is more than one chunk."""
     done, shown = 0, 0
     while done < steps:
         n = min(PROGRESS_CHUNK_STEPS, steps - done)
         world.sim.step(n)
         done += n
         tenth = done * 10 // steps
-        if tenth > shown:
+        if tenth > shown and progress is not None and steps > PROGRESS_CHUNK_STEPS:
             shown = tenth
             print(f"hil render: advancing the world: {world.t_ns / NS_PER_S:.0f} of "
                   f"{steps * world.sim.dt_ns / NS_PER_S:.0f} sim s ({10 * tenth}%)",

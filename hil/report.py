@@ -300,8 +300,8 @@ def load_run(run_dir: Path) -> RunData:
                    "failure": "no summary.json: the launcher ended without writing it "
                               "(killed?); the sim time is the last tick in telemetry.csv"}
         notes.append("summary.json is missing (the launcher did not finish): the run's "
-                     "figures are left out; telemetry, bus logs and events are complete up "
-                     "to where it stopped")
+                     "figures are left out; telemetry, bus logs and events are shown up to "
+                     "their last complete line")
     bodies, groups = _load_telemetry(run_dir / "telemetry.csv", notes)
     events = _load_events(run_dir / "events.jsonl", notes)
     frames: dict[str, list[CanFrame]] = {}

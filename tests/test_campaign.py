@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -74,7 +76,8 @@ def test_ctrl_c_stops_the_whole_campaign_and_keeps_the_faults_done(spawn, tmp_pa
     deadline = time.monotonic() + 120
     while not (events.exists() and '"run_start"' in events.read_text()):
         assert time.monotonic() < deadline and child.proc.poll() is None
-        time.sleep(0.05)  # polling the run's own record of its start, not a guess
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            child.proc.wait(timeout=0.05)  # the run's own record of its start, or an exit
     child.proc.send_signal(signal.SIGINT)  # during corrupt's 300-s run
     assert child.wait_exit(60) == 130
     assert "interrupted during 'corrupt'" in child.err.wait_for("hil campaign: interrupted", 5)
