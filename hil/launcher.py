@@ -144,28 +144,53 @@ class Events:
         self._f.close()
 
 
+def wall_duration(seconds: float) -> str:
+    """A wall-clock duration for people: ``42 s``, ``12 min 05 s``, ``5 h 28 min``."""
+    if not math.isfinite(seconds):
+        return "?"
+    s = max(0, round(seconds))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
+
+
+# Seconds of wall time between the plain progress lines written where there is no terminal
+# (a log file, nohup, CI): a long run says how far it is without a bar's carriage returns.
+PROGRESS_LINE_PERIOD_S = 30.0
+
+
 class Progress:
-    """A one-line progress bar on a terminal (sim time, realtime factor, ETA)."""
+    """A one-line progress bar on a terminal (sim time, realtime factor, ETA); elsewhere
+    a plain line every :data:`PROGRESS_LINE_PERIOD_S`."""
 
     def __init__(self, duration_ns: int, stream: IO[str]) -> None:
         self.duration_ns = duration_ns
         self.stream = stream
         self.enabled = stream.isatty()
         self.t0 = time.monotonic()
-        self._last = 0.0
+        self._last = 0.0 if self.enabled else self.t0
 
     def update(self, sim_ns: int, force: bool = False) -> None:
         now = time.monotonic()
-        if not self.enabled or (now - self._last < 0.2 and not force):
+        period = 0.2 if self.enabled else PROGRESS_LINE_PERIOD_S
+        if now - self._last < period and not (force and self.enabled):
             return
         self._last = now
         wall = max(now - self.t0, 1e-9)
         frac = min(1.0, sim_ns / self.duration_ns) if self.duration_ns else 1.0
         rtf = sim_ns / 1e9 / wall
         eta = (self.duration_ns - sim_ns) / 1e9 / rtf if rtf > 0 else math.inf
+        if not self.enabled:
+            self.stream.write(f"hil run: sim {sim_ns / 1e9:.1f} of {self.duration_ns / 1e9:.1f}"
+                              f" s ({100 * frac:.1f} %), {rtf:.1f}× real time, "
+                              f"ETA {wall_duration(eta)}\n")
+            self.stream.flush()
+            return
         bar = "#" * int(30 * frac)
         self.stream.write(f"\r[{bar:<30}] sim {sim_ns / 1e9:9.1f} s  {rtf:8.1f}× real time  "
-                          f"ETA {eta:6.1f} s ")
+                          f"ETA {wall_duration(eta):>12} ")
         self.stream.flush()
 
     def done(self) -> None:
