@@ -171,12 +171,19 @@ class Progress:
         self.enabled = stream.isatty()
         self.t0 = time.monotonic()
         self._last = 0.0 if self.enabled else self.t0
+        self._gone = False  # the stream broke (a reader that stopped): say no more
 
     def update(self, sim_ns: int, force: bool = False) -> None:
         now = time.monotonic()
         period = 0.2 if self.enabled else PROGRESS_LINE_PERIOD_S
-        if now - self._last < period and not (force and self.enabled):
+        if self._gone or (now - self._last < period and not (force and self.enabled)):
             return
+        try:
+            self._draw(now, sim_ns)
+        except (OSError, ValueError):  # BrokenPipeError, a closed file: not worth a run
+            self._gone = True
+
+    def _draw(self, now: float, sim_ns: int) -> None:
         self._last = now
         wall = max(now - self.t0, 1e-9)
         frac = min(1.0, sim_ns / self.duration_ns) if self.duration_ns else 1.0
@@ -194,9 +201,10 @@ class Progress:
         self.stream.flush()
 
     def done(self) -> None:
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
+        if self.enabled and not self._gone:
+            with contextlib.suppress(OSError, ValueError):
+                self.stream.write("\n")
+                self.stream.flush()
 
 
 class Launcher:

@@ -59,3 +59,23 @@ def test_on_a_terminal_the_bar_is_redrawn_in_place(monkeypatch: pytest.MonkeyPat
     text = out.getvalue()
     assert text.startswith("\r[" + "#" * 15 + " " * 15 + "]") and text.endswith("\n")
     assert "10.0× real time" in text and "ETA" in text and "5 s" in text
+
+
+def test_a_broken_stream_silences_the_progress_and_never_stops_the_run(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    clock = _Clock()
+    monkeypatch.setattr(launcher.time, "monotonic", clock)
+
+    class Broken(io.StringIO):
+        writes = 0
+
+        def write(self, s: str) -> int:
+            Broken.writes += 1
+            raise BrokenPipeError(32, "Broken pipe")  # the reader (| head) has gone
+
+    p = Progress(3600 * 10**9, Broken())
+    for wall_s in (31, 62, 93):
+        clock.t = 1000.0 + wall_s
+        p.update(wall_s * 10**9)  # no exception reaches the run
+    p.done()
+    assert Broken.writes == 1  # tried once, then quiet
