@@ -15,12 +15,15 @@ Exceptions::
      │                             type it was read as (schema version, length, fields)
      └── VcanError                 the virtual CAN bus cannot do what was asked
           ├── VcanInitializationError (also can.CanInitializationError)
-          │                        no arbiter at the endpoint, no such channel, node name
-          │                        taken, attach timed out
+          │    │                   no arbiter at the endpoint, node name taken, attach
+          │    │                   timed out
+          │    └── VcanUnknownChannelError (also ConfigError)
+          │                        the arbiter serves no such channel (a bad setting:
+          │                        ``hil candump`` exits with status 2)
           └── VcanOperationError (also can.CanOperationError)
                                    a frame invalid before it leaves, a closed bus
 
-The two ``Vcan*`` leaves are defined in :mod:`hil.vcan.interface` (they derive from
+The ``Vcan*`` leaves are defined in :mod:`hil.vcan.interface` (they derive from
 python-can's exceptions as well, so callers of ``can.Bus`` catch them the python-can way);
 the rest here, so importing :mod:`hil` stays cheap.
 """

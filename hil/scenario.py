@@ -3,8 +3,9 @@
 A scenario is a TOML file (see ``scenarios/``) validated against :data:`SCHEMA` before
 anything starts. Every error names the file, the field, the bad value and what was expected;
 ``hil run`` prints it and exits with status 2, never a traceback. ``--set key=value``
-overrides any field by its dotted path (``run.duration_s=60``, ``sail.0.fsw.theta_deg=-20``;
-``*`` for every item of a list: ``sail.*.fsw.agent.rule=closest``);
+overrides any field by its dotted path (``run.duration_s=60``, ``sail.0.fsw.theta_deg=-20``,
+or as the error messages write it, ``sail[0].fsw.theta_deg=-20``; an item by its name,
+``sail.sail0.r_au=1.2``; ``*`` for every item of a list: ``sail.*.fsw.agent.rule=closest``);
 the value is read as a TOML value (``true``, ``1.5``, ``"text"``, ``[1, 2]``) or else kept as
 a string.
 
@@ -35,7 +36,7 @@ import difflib
 import math
 import re
 import tomllib
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
@@ -319,11 +320,21 @@ def _type_name(value: Any) -> str:
             list: "a list", dict: "a table"}.get(type(value), type(value).__name__)
 
 
+# Words a user may try for a field that has another name (checked before the spelling).
+_ALIASES = {"speed": "realtime_factor", "factor": "realtime_factor", "rtf": "realtime_factor",
+            "realtime": "time_mode", "mode": "time_mode", "duration": "duration_s",
+            "dt": "frame_ms", "frame": "frame_ms", "step_ms": "frame_ms",
+            "theta": "theta_deg", "distance_au": "r_au", "r": "r_au",
+            "drift_ppm": "clock_drift_ppm", "offset_s": "clock_offset_s"}
+
+
 def unknown_field(name: str, known: Iterable[str]) -> str:
     """The message for an unknown field: the nearest known name if one is close (a typo),
     then every known name."""
     names = sorted(known)
-    near = difflib.get_close_matches(name, names, n=1, cutoff=0.75)
+    alias = _ALIASES.get(name.lower())
+    near = [alias] if alias in names else difflib.get_close_matches(name, names, n=1,
+                                                                    cutoff=0.75)
     hint = f"did you mean {near[0]!r}? " if near else ""
     return f"unknown field; {hint}expected one of: {', '.join(names)}"
 
@@ -432,8 +443,12 @@ def _cross_checks(source: str, sc: dict[str, Any]) -> None:
                                 "expected 'sunsensor' among them")
 
 
+_INDEX_RE = re.compile(r"\[([^\[\]]*)\]")
+
+
 def parse_override(text: str) -> tuple[list[str], Any]:
-    """``a.b.0.c=value`` → (['a', 'b', '0', 'c'], value read as TOML, else a string)."""
+    """``a.b.0.c=value`` or ``a.b[0].c=value`` → (['a', 'b', '0', 'c'], value read as TOML,
+    else a string)."""
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
         raise ScenarioError("--set", text, "expected KEY=VALUE, e.g. run.duration_s=60")
@@ -441,7 +456,37 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
-    return key.strip().split("."), value
+    parts = _INDEX_RE.sub(lambda m: "." + m.group(1).strip(), key.strip()).split(".")
+    if any(not p.strip() for p in parts):
+        raise ScenarioError("--set", text, f"{key.strip()}: an empty part in the path; expected "
+                            "e.g. run.duration_s or sail[0].fsw.theta_deg")
+    return [p.strip() for p in parts], value
+
+
+def _list_item(node: list[Any], part: str, where: str, text: str) -> int:
+    """The index of ``part`` in a list of tables: a number, or an item's ``name``."""
+    if part.isdigit():
+        if int(part) < len(node):
+            return int(part)
+    else:
+        for k, item in enumerate(node):
+            if isinstance(item, dict) and item.get("name") == part:
+                return k
+    if not node:
+        raise ScenarioError("--set", text, f"{where}: no item {part}; the list is empty")
+    names = [str(item["name"]) for item in node if isinstance(item, dict) and "name" in item]
+    index = "index 0" if len(node) == 1 else f"indices 0 … {len(node) - 1}"
+    named = f", or by name: {', '.join(names)}" if names else ""
+    raise ScenarioError("--set", text, f"{where}: no item {part!r}; the list has "
+                        f"{len(node)} ({index}{named})")
+
+
+def _path(parts: Sequence[str]) -> str:
+    """``['sail', '3', 'r_au']`` → ``sail[3].r_au``, as the error messages write fields."""
+    out = ""
+    for part in parts:
+        out += f"[{part}]" if part.isdigit() or part == "*" else (f".{part}" if out else part)
+    return out
 
 
 def apply_override(doc: dict[str, Any], parts: list[str], value: Any, text: str) -> None:
@@ -454,23 +499,20 @@ def apply_override(doc: dict[str, Any], parts: list[str], value: Any, text: str)
                 apply_override(doc, [*parts[:i], str(k), *parts[i + 1:]], value, text)
             return
         if isinstance(node, list):
-            if not part.isdigit() or int(part) >= len(node):
-                raise ScenarioError("--set", text, f"{'.'.join(parts[: i + 1])}: no item "
-                                    f"{part}; the list has {len(node)}")
-            node = node[int(part)]
+            node = node[_list_item(node, part, _path(parts[: i + 1]), text)]
             continue
+        if not isinstance(node, dict):
+            raise ScenarioError("--set", text, f"{_path(parts[:i])} is not a table")
         if part not in node:
             node[part] = [] if nxt.isdigit() else {}
         node = node[part]
     last = parts[-1]
     if isinstance(node, list):
-        if not last.isdigit() or int(last) >= len(node):
-            raise ScenarioError("--set", text, f"no item {last}; the list has {len(node)}")
-        node[int(last)] = value
+        node[_list_item(node, last, _path(parts), text)] = value
     elif isinstance(node, dict):
         node[last] = value
     else:
-        raise ScenarioError("--set", text, f"{'.'.join(parts[:-1])} is not a table")
+        raise ScenarioError("--set", text, f"{_path(parts[:-1])} is not a table")
 
 
 @dataclass

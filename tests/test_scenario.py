@@ -39,7 +39,8 @@ def test_defaults_fill_a_minimal_file(tmp_path: Path) -> None:
     [
         ("[run]\nduration_s = -5\n[[sail]]\nname='a'", "run.duration_s", "> 0"),
         ("[run]\nduration_s = 'long'\n[[sail]]\nname='a'", "run.duration_s", "'long' (text)"),
-        ("[run]\nspeed = 2\n[[sail]]\nname='a'", "run.speed", "unknown field"),
+        ("[run]\nspeed = 2\n[[sail]]\nname='a'", "run.speed",
+         "unknown field; did you mean 'realtime_factor'?"),
         ("[run]\nduraton_s = 5\n[[sail]]\nname='a'", "run.duraton_s",
          "did you mean 'duration_s'?"),
         ("[[sail]]\nname='a'\n[[fault]]\nkind='drop'\nbus='a'\nstart=5", "fault[0].start",
@@ -88,12 +89,33 @@ def test_overrides_by_dotted_path(tmp_path: Path) -> None:
     assert sc.data["run"]["duration_s"] == 60.0
     assert sc.sails[0]["fsw"]["theta_deg"] == -20.0
     assert sc.data["run"]["name"] == "other"
-    with pytest.raises(ScenarioError, match="no item 3"):
+    with pytest.raises(ScenarioError, match="no item '3'"):
         load(path, ["sail.3.r_au=2"])
     with pytest.raises(ScenarioError, match="KEY=VALUE"):
         load(path, ["run.duration_s"])
     with pytest.raises(ScenarioError, match=r"run\.duration_s: got -1"):
         load(path, ["run.duration_s=-1"])
+
+
+def test_overrides_as_the_messages_write_fields_and_items_by_name(tmp_path: Path) -> None:
+    path = write(tmp_path, MINIMAL + "[[sail]]\nname = 'sail1'\n")
+    sc = load(path, ["sail[1].fsw.theta_deg=-20", "sail.sail0.r_au=1.5", "sail[*].phase_deg=3"])
+    assert sc.sails[1]["fsw"]["theta_deg"] == -20.0 and sc.sails[0]["fsw"]["theta_deg"] != -20
+    assert sc.sails[0]["r_au"] == 1.5 and sc.sails[1]["r_au"] == 1.0
+    assert [s["phase_deg"] for s in sc.sails] == [3.0, 3.0]
+    # the message a bad value gets names the field the way --set takes it
+    with pytest.raises(ScenarioError, match=r"sail\[1\]\.r_au: got -1") as err:
+        load(path, ["sail[1].r_au=-1"])
+    assert load(path, [str(err.value).split(": ")[1] + "=2"]).sails[1]["r_au"] == 2.0
+    with pytest.raises(ScenarioError, match=r"sail\[5\]: no item '5'; the list has 2 "
+                                            r"\(indices 0 … 1, or by name: sail0, sail1\)"):
+        load(path, ["sail[5].r_au=2"])
+    with pytest.raises(ScenarioError, match="no item 'bob'"):
+        load(path, ["sail.bob.r_au=2"])
+    with pytest.raises(ScenarioError, match="an empty part"):
+        load(path, ["run..duration_s=2"])
+    with pytest.raises(ScenarioError, match=r"sail\[0\]\.name is not a table"):
+        load(path, ["sail[0].name.x=2"])
 
 
 def test_a_star_overrides_every_item_of_a_list() -> None:

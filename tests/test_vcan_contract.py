@@ -36,7 +36,8 @@ from envsim.wire import (
     zenoh_config,
 )
 from envsim.wire import WireFormatError as EnvsimWireFormatError
-from hil import WireFormatError
+from hil import ConfigError, WireFormatError
+from hil.cli import main as hil_main
 from hil.vcan.wire import (
     BusEvent,
     EventKind,
@@ -339,6 +340,12 @@ def test_hil_tells_what_to_do_when_misconfigured(shared_arbiter: ArbiterProcess)
     with pytest.raises(can.CanInitializationError, match="serves no channel 'nope'"):
         can.Bus(interface="hil", channel="nope", endpoint=shared_arbiter.endpoint,
                 run=shared_arbiter.run)
+    # a bad channel name is a bad setting: ConfigError too, so `hil candump` exits with 2
+    with pytest.raises(ConfigError, match="serves no channel 'nope'"):
+        can.Bus(interface="hil", channel="nope", endpoint=shared_arbiter.endpoint,
+                run=shared_arbiter.run)
+    assert hil_main(["candump", "nope", "--endpoint", shared_arbiter.endpoint,
+                     "--run", shared_arbiter.run]) == 2
     with pytest.raises(can.CanInitializationError, match="no arbiter answers"):
         can.Bus(interface="hil", channel="t0", endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     with pytest.raises(can.CanInitializationError, match="only talks zenoh on loopback"):

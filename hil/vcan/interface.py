@@ -92,7 +92,7 @@ import can
 import zenoh
 
 from envsim.wire import NetworkRuleError, direct_callback, key, loopback_endpoint, zenoh_config
-from hil import VcanError, WireFormatError
+from hil import ConfigError, VcanError, WireFormatError
 from hil.vcan import local
 from hil.vcan.bits import CAN_FD_LENGTHS
 from hil.vcan.confinement import (
@@ -138,7 +138,7 @@ from hil.vcan.wire import (
     unpack_stats,
 )
 
-__all__ = ["HilBus", "VcanInitializationError", "VcanOperationError"]
+__all__ = ["HilBus", "VcanInitializationError", "VcanOperationError", "VcanUnknownChannelError"]
 
 log = logging.getLogger(__name__)
 
@@ -179,6 +179,10 @@ def _shutdown_open_buses() -> None:
 
 class VcanInitializationError(VcanError, can.CanInitializationError):
     """The bus could not be opened: no arbiter, no such channel, name taken, timeout."""
+
+
+class VcanUnknownChannelError(VcanInitializationError, ConfigError):
+    """The arbiter serves no channel of that name (in that run): a bad setting."""
 
 
 class VcanOperationError(VcanError, can.CanOperationError):
@@ -384,7 +388,7 @@ class HilBus(can.BusABC):
                 runs = self._served_runs(session, attach_timeout)
                 where = (f"it serves runs {', '.join(sorted(runs))} (pass run=...)" if runs
                          else "it serves no channel at all")
-            raise VcanInitializationError(
+            raise VcanUnknownChannelError(
                 f"the arbiter at {self.endpoint} serves no channel {self.channel!r} in run "
                 f"{self.run!r}; {where}"
             )
