@@ -25,7 +25,8 @@ one process without zenoh. Beside them, the floor that messaging sets: a round t
 local link (the arbiter's Unix socket to a node on its host, :mod:`hil.vcan.local`) to a
 process that answers at once, times the lockstep rounds a frame takes; and a zenoh round
 trip between a router process (as the arbiter's) and a client, what the world's ticks and
-images cost. ``all`` puts every device on every sail (LED
+images cost; and :mod:`hil.floor`, the same processes passing a frame's lockstep messages
+with no work in them. ``all`` puts every device on every sail (LED
 array, stereo rig and shutter bank too, used as the sensor scenarios use them).
 
 Numbers depend on the machine and on whatever else runs on it; the load average is
@@ -57,6 +58,7 @@ _DATA = struct.Struct("<BI3x")  # sender index, seq, padding: 8 bytes
 BENCH_ID = 0x100  # node i sends on BENCH_ID + i
 CAN_P99_TARGET_US = 1000.0  # one-way latency at 50 % load, real time (virtual CAN issue)
 _GUARD_S = 60.0  # failure guard while waiting for children
+FLOOR_SECONDS = 2.0  # wall seconds of hil.floor's skeleton per sail count
 
 
 # -- node process ---------------------------------------------------------------------------
@@ -775,8 +777,11 @@ def loop_figures(n_sails: int, duration_s: float, workdir: Path,
 def _loop_bench(args: argparse.Namespace) -> int:
     import tempfile
 
+    from hil.floor import describe, floor
+
     rtt = zenoh_round_trip_us()  # before the runs, on the machine as they find it
     link_rtt = local_round_trip_us()
+    floors = [floor(n, FLOOR_SECONDS) for n in args.sails]
     results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="hil-loop-") as tmp:
         for n in args.sails:
@@ -784,6 +789,7 @@ def _loop_bench(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"loop": results, "zenoh_round_trip_us": rtt,
                           "local_link_round_trip_us": link_rtt,
+                          "floor": [asdict(f) for f in floors],
                           "references": REFERENCES}, indent=1))
         return 0
     print("hil bench loop: lockstep, every process real (world, devices, buses, flight "
@@ -832,6 +838,11 @@ def _loop_bench(args: argparse.Namespace) -> int:
     print(f"  zenoh round trip between the arbiter's router process and a client process "
           f"(the world's ticks and images, and nodes on another host, travel on zenoh): p50 "
           f"{rtt['p50_us']:.0f} µs, p99 {rtt['p99_us']:.0f} µs")
+    print("  the same processes and lockstep messages with no work in them (python -m "
+          "hil.floor): what the bench's shape costs by itself; the rest of each figure above "
+          "is the Python the processes run at each wake-up")
+    for f in floors:
+        print(f"    {describe(f)}")
     print(f"  references: {REFERENCES}")
     return 0
 
