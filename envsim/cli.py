@@ -29,6 +29,23 @@ def positive(kind: type[float] | type[int]):  # type: ignore[no-untyped-def]
     return parse
 
 
+def within(lo: float, hi: float, unit: str = "",  # type: ignore[no-untyped-def]
+           kind: type[float] | type[int] = float):
+    """An argparse ``type``: a number of ``kind`` in [lo, hi], else a usage error (status
+    2)."""
+    def parse(text: str) -> float | int:
+        try:
+            value = kind(text)
+        except ValueError:
+            what = "a whole number" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"expected {lo:g} … {hi:g}{unit}, got {text}")
+        return value
+
+    return parse
+
+
 def positive_list(kind: type[float] | type[int]):  # type: ignore[no-untyped-def]
     """An argparse ``type``: comma-separated numbers of ``kind``, each above 0."""
     one = positive(kind)
@@ -204,15 +221,15 @@ def build_parser() -> argparse.ArgumentParser:
     common(rc)
     rc.add_argument(
         "--theta",
-        type=float,
+        type=within(-90.0, 90.0, " degrees (90 is edge-on)"),
         required=True,
         metavar="DEG",
-        help="θ the sail holds, degrees (−35.3 slows it, +35.3 speeds it)",
+        help="θ the sail holds, degrees, −90 … 90 (−35.3 slows it, +35.3 speeds it)",
     )
     rc.add_argument("--days", type=positive(float), default=30.0, metavar="D")
     rc.add_argument(
         "--t0",
-        type=int,
+        type=within(0, 10**10, " s", kind=int),
         default=0,
         metavar="S",
         help="seconds flown edge-on before the sail turns to θ (default 0)",

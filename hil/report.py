@@ -289,6 +289,9 @@ def load_run(run_dir: Path) -> RunData:
     :raises ReportError: naming the file that is missing or corrupt.
     """
     run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ReportError(f"{run_dir}: a file, not a run folder; give the folder `hil run` "
+                          "wrote (it holds scenario.toml, telemetry.csv, summary.json)")
     if not run_dir.is_dir():
         raise ReportError(f"{run_dir}: no such run folder")
     notes: list[str] = []

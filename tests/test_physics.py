@@ -352,3 +352,19 @@ def test_a_sail_set_at_theta_faces_its_sun_sensor_to_the_sun(theta_deg: float) -
     w = World(WorldConfig(sails=(SailSpec("s", theta_deg=theta_deg),)))
     d = w.sun_direction_sensor(0)
     assert math.degrees(math.atan2(d[0], d[2])) == pytest.approx(-theta_deg, abs=1e-9)
+
+
+@pytest.mark.parametrize(("args", "said"), [
+    (["race", "--theta", "100"], "expected -90 … 90 degrees"),
+    (["race", "--theta", "-35.3", "--t0", "-4"], "--t0: expected 0"),
+    (["race", "--theta", "-35.3", "--t0", "1.5"], "expected a whole number, got '1.5'"),
+    (["table1", "--au", "-1"], "expected a value > 0"),
+])
+def test_the_cli_refuses_values_outside_the_papers_ranges(
+        args: list[str], said: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from envsim.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    assert e.value.code == 2
+    assert said in capsys.readouterr().err

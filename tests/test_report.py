@@ -438,3 +438,10 @@ def test_the_cli_end_to_end_reports_a_missing_folder_without_a_traceback(tmp_pat
                        capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
     assert r.returncode == 2
     assert "no such run folder" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_file_given_for_the_run_folder_is_named_as_a_file(tmp_path: Path) -> None:
+    f = tmp_path / "summary.json"
+    f.write_text("{}")
+    with pytest.raises(ReportError, match="a file, not a run folder"):
+        load_run(f)
