@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, NamedTuple, TextIO
 
 import can
@@ -369,10 +370,22 @@ def _cansend(args: argparse.Namespace) -> int:
 # -- run ------------------------------------------------------------------------------------
 
 
+def default_out(name: str, root: str | Path = "runs") -> Path:
+    """``runs/<name>-<date>-<time>``, with ``-2``, ``-3`` … if a run of the same second
+    took it (runs started one after another in a loop)."""
+    base = Path(root) / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out, k = base, 1
+    while out.exists():
+        k += 1
+        out = base.with_name(f"{base.name}-{k}")
+    return out
+
+
 def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario file, e.g. scenarios/demo.toml")
     p.add_argument("--out", metavar="DIR",
-                   help="run folder (default: runs/<name>-<date>-<time>)")
+                   help="run folder (default: runs/<name>-<date>-<time>, -2, -3 … after "
+                        "it if that is taken)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field, e.g. --set run.duration_s=60 (repeatable)")
     p.add_argument("--realtime", type=float, metavar="FACTOR",
@@ -404,8 +417,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"hil run: {exc}", file=sys.stderr)
         return 2
     name = sc.data["run"]["name"]
-    out = Path(args.out) if args.out else Path("runs") / (
-        f"{name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = Path(args.out) if args.out else default_out(name)
     if out.exists() and any(out.iterdir()):
         print(f"hil run: {out} exists and is not empty; give another --out", file=sys.stderr)
         return 2
@@ -481,8 +493,7 @@ def _campaign(args: argparse.Namespace) -> int:
     from hil.campaign import run_campaign
     from hil.scenario import ScenarioError
 
-    out = Path(args.out) if args.out else Path("runs") / (
-        f"campaign-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = Path(args.out) if args.out else default_out("campaign")
     try:
         run_campaign(args.scenario, out, faults=args.faults, overrides=list(args.set),
                      start_s=args.start_s, fault_s=args.fault_s, duration_s=args.duration_s)

@@ -42,3 +42,19 @@ def test_a_folder_without_a_live_bus_says_why(tmp_path: Path, events: list[dict[
         live_bus_address(str(tmp_path))
     assert main(["cansend", "sail0", "123#00", "--from", str(tmp_path)]) == 2
     assert words in capsys.readouterr().err
+
+
+def test_the_default_run_folder_of_a_run_in_the_same_second_gets_a_suffix(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import time
+
+    from hil.cli import default_out
+
+    monkeypatch.setattr(time, "strftime", lambda fmt, *a: "20261224-120000")
+    first = default_out("demo", tmp_path)
+    assert first == tmp_path / "demo-20261224-120000"
+    first.mkdir()
+    second = default_out("demo", tmp_path)
+    assert second == tmp_path / "demo-20261224-120000-2"
+    second.mkdir()
+    assert default_out("demo", tmp_path).name == "demo-20261224-120000-3"
