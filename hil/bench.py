@@ -779,13 +779,23 @@ def _loop_bench(args: argparse.Namespace) -> int:
 
     from hil.floor import describe, floor
 
+    t0 = time.monotonic()
+
+    def note(what: str) -> None:  # progress on stderr: the results go to stdout at the end
+        print(f"hil bench loop: {what} ({time.monotonic() - t0:.0f} s)", file=sys.stderr,
+              flush=True)
+
+    note("round trips: zenoh, local link")
     rtt = zenoh_round_trip_us()  # before the runs, on the machine as they find it
     link_rtt = local_round_trip_us()
+    note(f"the messaging floor (python -m hil.floor), {FLOOR_SECONDS:g} s per sail count")
     floors = [floor(n, FLOOR_SECONDS) for n in args.sails]
     results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="hil-loop-") as tmp:
         for n in args.sails:
+            note(f"{n} sail(s), {args.duration:g} sim s in lockstep, every process real")
             results.append(loop_figures(n, args.duration, Path(tmp), args.devices))
+            note(f"{n} sail(s): {results[-1]['realtime_factor']:.1f}× real time")
     if args.json:
         print(json.dumps({"loop": results, "zenoh_round_trip_us": rtt,
                           "local_link_round_trip_us": link_rtt,
