@@ -24,7 +24,8 @@ hops that the world's ticks, images and actuations take in the bench):
    once every bus is done the world sends the truth to the recorder and begins the next
    frame.
 
-That is 13 node wake-ups per sail and frame (the bench's nodes wake about 14 times), and
+That is 10 node wake-ups per sail and frame (the loop benchmark puts the bench's nodes on
+a CPU about 15 times per sail and frame, zenoh's threads in the sun sensor among them), and
 every message a few bytes, so the figure is an upper bound: no bench with these processes
 and this lockstep, written in Python, runs faster here. Frames are 1 s of sim time, as
 the loop benchmark's, so frames per wall second is the real-time factor.

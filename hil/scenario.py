@@ -473,7 +473,7 @@ def _list_item(node: list[Any], part: str, where: str, text: str) -> int:
             if isinstance(item, dict) and item.get("name") == part:
                 return k
     if not node:
-        raise ScenarioError("--set", text, f"{where}: no item {part}; the list is empty")
+        raise ScenarioError("--set", text, f"{where}: no item {part!r}; the list is empty")
     names = [str(item["name"]) for item in node if isinstance(item, dict) and "name" in item]
     index = "index 0" if len(node) == 1 else f"indices 0 … {len(node) - 1}"
     named = f", or by name: {', '.join(names)}" if names else ""
