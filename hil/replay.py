@@ -246,9 +246,14 @@ def _scenario(run_dir: Path) -> dict[str, Any]:
         raise ReplayError(f"{path}: not TOML ({exc})") from None
 
 
-def _sail_entry(sc: dict[str, Any], sail: str, run_dir: Path) -> dict[str, Any]:
+def _sail_entry(sc: dict[str, Any], sail: str | None, run_dir: Path) -> dict[str, Any]:
     sails = sc.get("sail", [])
     names = [s.get("name") for s in sails]
+    if sail is None:  # no --sail: the run's only sail
+        if len(sails) == 1:
+            return dict(sails[0])
+        raise ReplayError(f"--sail: the run has {len(sails)} sails ({', '.join(map(str, names))}); "
+                          "give one by its index (0 …) or its name")
     if sail.isdigit() and sail not in names:
         i = int(sail)
         if not 0 <= i < len(sails):
@@ -405,13 +410,13 @@ def _parse_set(items: Sequence[str]) -> dict[str, Any]:
 # -- the replay -----------------------------------------------------------------------------------
 
 
-def replay(run_dir: str | Path, sail: str, *, fsw_cmd: str | Sequence[str] | None = None,
+def replay(run_dir: str | Path, sail: str | None, *, fsw_cmd: str | Sequence[str] | None = None,
            sets: Sequence[str] = (), timeout_s: float = DEFAULT_TIMEOUT_S,
            settle_s: float = DEFAULT_SETTLE_S, out_dir: str | Path | None = None,
            until_s: float | None = None, extra_fsw_ids: Sequence[int] = ()) -> ReplayResult:
     """Replay one sail of a run folder against a fresh flight software (module docstring).
 
-    :param sail: the sail's name or its index in the scenario.
+    :param sail: the sail's name or its index in the scenario; None: the only sail.
     :param fsw_cmd: the flight software's command (the config path is appended), default the
         scenario's ``sail.fsw.command`` or ``python -m flightsw --config``.
     :param sets: ``KEY=VALUE`` changes to the flight software's config (JSON values).
@@ -429,7 +434,7 @@ def replay(run_dir: str | Path, sail: str, *, fsw_cmd: str | Sequence[str] | Non
     t_start = time.monotonic()
     run = Path(run_dir)
     sc = _scenario(run)
-    entry = _sail_entry(sc, str(sail), run)
+    entry = _sail_entry(sc, None if sail is None else str(sail), run)
     name = str(entry["name"])
     cfg_src = run / "config" / f"{name}-fsw.json"
     try:
@@ -537,8 +542,9 @@ def _feed(bus: Any, frames: list[RecordedFrame], result: ReplayResult, timeout_s
 def add_replay_args(p: argparse.ArgumentParser) -> None:
     """The options of ``hil replay``."""
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder `hil run` wrote")
-    p.add_argument("--sail", required=True, metavar="I",
-                   help="the sail: its index in the scenario (0, 1, …) or its name")
+    p.add_argument("--sail", metavar="I",
+                   help="the sail: its index in the scenario (0, 1, …) or its name; "
+                        "needed when the run has more than one")
     p.add_argument("--fsw-cmd", metavar="CMD",
                    help="flight software to replay (shell words; the config path is appended), "
                         "default: the run's, e.g. 'python my_fsw.py'")

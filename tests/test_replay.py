@@ -18,7 +18,15 @@ from typing import Any
 import pytest
 
 from devices.icd import load_database
-from hil.replay import RecordedFrame, ReplayResult, _feed, replay, replay_main
+from hil.replay import (
+    RecordedFrame,
+    ReplayError,
+    ReplayResult,
+    _feed,
+    _sail_entry,
+    replay,
+    replay_main,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 SINGLE = ROOT / "scenarios" / "single-sail.toml"
@@ -153,6 +161,16 @@ def test_a_bad_sail_is_refused_before_anything_starts(
         run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert replay_main([str(run_dir), "--sail", "7"]) == 2
     assert "the run has 1 sail(s): ['sail0']" in capsys.readouterr().err
+
+
+def test_without_sail_the_only_sail_is_replayed_and_of_several_none_is_guessed() -> None:
+    one = {"sail": [{"name": "sail0"}]}
+    assert _sail_entry(one, None, Path("run"))["name"] == "sail0"
+    two = {"sail": [{"name": "slow"}, {"name": "fast"}]}
+    assert _sail_entry(two, "fast", Path("run"))["name"] == "fast"
+    assert _sail_entry(two, "1", Path("run"))["name"] == "fast"
+    with pytest.raises(ReplayError, match=r"the run has 2 sails \(slow, fast\); give one"):
+        _sail_entry(two, None, Path("run"))
 
 
 # -- component: the ordered feed against a scripted flight software --------------------------
