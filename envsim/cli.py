@@ -14,14 +14,19 @@ from envsim.constants import CONSTANT_SETS
 from envsim.integrators import INTEGRATORS
 
 
+def _number(text: str, kind: type[float] | type[int]) -> float | int:
+    """``text`` as a number of ``kind``, else argparse's usage error."""
+    try:
+        return kind(text)
+    except ValueError:
+        what = "an integer" if kind is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+
+
 def positive(kind: type[float] | type[int]):  # type: ignore[no-untyped-def]
     """An argparse ``type``: a number of ``kind`` above 0, else a usage error (status 2)."""
     def parse(text: str) -> float | int:
-        try:
-            value = kind(text)
-        except ValueError:
-            what = "an integer" if kind is int else "a number"
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        value = _number(text, kind)
         if value <= 0:
             raise argparse.ArgumentTypeError(f"expected a value > 0, got {text}")
         return value
@@ -34,11 +39,7 @@ def within(lo: float, hi: float, unit: str = "",  # type: ignore[no-untyped-def]
     """An argparse ``type``: a number of ``kind`` in [lo, hi], else a usage error (status
     2)."""
     def parse(text: str) -> float | int:
-        try:
-            value = kind(text)
-        except ValueError:
-            what = "a whole number" if kind is int else "a number"
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        value = _number(text, kind)
         if not lo <= value <= hi:
             raise argparse.ArgumentTypeError(f"expected {lo:g} … {hi:g}{unit}, got {text}")
         return value

@@ -357,7 +357,7 @@ def test_a_sail_set_at_theta_faces_its_sun_sensor_to_the_sun(theta_deg: float) -
 @pytest.mark.parametrize(("args", "said"), [
     (["race", "--theta", "100"], "expected -90 … 90 degrees"),
     (["race", "--theta", "-35.3", "--t0", "-4"], "--t0: expected 0"),
-    (["race", "--theta", "-35.3", "--t0", "1.5"], "expected a whole number, got '1.5'"),
+    (["race", "--theta", "-35.3", "--t0", "1.5"], "expected an integer, got '1.5'"),
     (["table1", "--au", "-1"], "expected a value > 0"),
 ])
 def test_the_cli_refuses_values_outside_the_papers_ranges(
