@@ -1776,6 +1776,9 @@ class Run(Launcher):
                     "rejected_total": st.get("rejected_total"),
                     "error_frames": st.get("error_frames"),
                     "missed_barriers": st.get("missed_barriers"),
+                    # nodes whose zenoh token lapsed while their local link stayed open
+                    # (stopped past zenoh's lease): kept on the bus
+                    "tokens_lapsed": st.get("tokens_lapsed"),
                     "lockstep_rounds": st.get("lockstep_rounds"),
                     "ticks_relayed": st.get("ticks_relayed"),
                     "lockstep_round_wait_s": st.get("lockstep_round_wait_s"),

@@ -308,3 +308,36 @@ def test_a_stopped_device_holds_up_only_the_answers_the_world_waits_for(
     # the sun record stopped while the sensor was: the flight software saw it
     modes = [(e["sim_time_ns"], e["mode_name"]) for e in events if e["event"] == "mode"]
     assert any(4 * NS < t <= 9 * NS and m != "HOLD" for t, m in modes), modes
+
+
+def test_a_device_stopped_past_zenohs_lease_comes_back_on_its_bus(tmp_path: Path) -> None:
+    """The actuator stopped for three frames with the world's default deadline (5 s of wall
+    time each): 15 s, past zenoh's 10-s lease, so the router drops its session and its
+    liveliness token goes. Its local link stays open, so the arbiter keeps it on the bus
+    (``tokens_lapsed``); before, it detached it, took its frames as from an unknown node,
+    and every later frame missed its deadline until the run's end."""
+    text = PAUSES.replace("deadline_ms = 1000\n", "").split("[[fault]]")[0] + """
+[[fault]]
+kind = "pause"
+sail = "sail0"
+process = "actuator"
+start_s = 8
+end_s = 11
+"""
+    (tmp_path / "s.toml").write_text(text)
+    out = tmp_path / "run"
+    b = Bench(Run(load(tmp_path / "s.toml"), out))
+    try:
+        assert b.wait_done() == 0
+    finally:
+        b.stop()
+        b.run.stop_all()
+    s = json.loads((out / "summary.json").read_text())
+    bus = s["buses"]["sail0"]
+    assert bus["tokens_lapsed"] >= 1, "the pause did not outlast zenoh's lease"
+    assert bus["nodes"]["actuator"]["rejected"] == {}
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    missed = [e["sim_time_ns"] for e in events if e["event"] == "deadline_missed"]
+    assert missed and all(8 * NS <= t <= 11 * NS for t in missed), missed
+    rows = [r for r in csv.DictReader((out / "telemetry.csv").open()) if r["body"] == "sail0"]
+    assert len(rows) == 18, "a row every tick"

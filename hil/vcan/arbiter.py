@@ -47,8 +47,11 @@ Bus time, integer ns, comes from one of two clocks:
 
 Nodes attach and detach through zenoh liveliness tokens: a node process that dies (even by
 SIGKILL) loses its TCP link, zenoh withdraws its token, and the arbiter detaches it; its
-queued frames are discarded, a frame already on the wire completes. Two processes claiming
-one node name: the second is refused.
+queued frames are discarded, a frame already on the wire completes. A node on a local link
+is detached when its link closes (a process that dies closes it at once); a token withdrawn
+while the link stays open (a process stopped for longer than zenoh's lease, 10 s) leaves it
+on the bus, counted in ``tokens_lapsed``. Two processes claiming one node name: the second
+is refused.
 
 The arbiter counts everything it rejects (undecodable payloads, frames the wire model
 refuses) per node and per reason. It serves those counters, the bus load per second and
@@ -434,6 +437,7 @@ class _Bus:
         self.links_all: tuple[ArbiterLink, ...] = ()
         self.zenoh_all = 0  # attached rx-stream nodes that read it on zenoh
         self.local_links_refused = 0
+        self.tokens_lapsed = 0  # tokens withdrawn while the node's local link stayed open
         # Lockstep: one round at a time, whichever thread runs it (see _step).
         self._step_lock = threading.Lock()
         self._waiting_since: float | None = None  # wall time the last round went out
@@ -577,6 +581,16 @@ class _Bus:
                         cfg.data_bitrate_bps or 0, self.clock.mode, session_id,
                         self.clock.origin_monotonic_ns if realtime else 0)))
             elif owner == session_id:
+                if link is not None:
+                    # Its local link is still open, so its process is alive: stopped (a
+                    # pause fault, a debugger) or too busy to keep its zenoh session past
+                    # the lease, which zenoh then closes. The link's close is what says a
+                    # node is gone (:meth:`_on_link_gone`); it stays on the bus, and its
+                    # token comes back when its session reconnects.
+                    self.tokens_lapsed += 1
+                    log.info("%s: %r lost its zenoh token but not its local link; kept",
+                             self.channel, name)
+                    return
                 self._detach_locked(name)
             else:
                 return  # a refused duplicate went away
@@ -1147,6 +1161,7 @@ class _Bus:
                 # nodes attached over a local link (hil.vcan.local), and links refused
                 "local_links": sum(1 for r in self.attached.values() if r.key in self.links),
                 "local_links_refused": self.local_links_refused,
+                "tokens_lapsed": self.tokens_lapsed,
                 "fault_rules": self.fault_rules,
                 "fault_rules_rejected": self.faults_rejected,
                 "failed_attempts": s.failed_attempts,
