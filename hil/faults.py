@@ -262,7 +262,9 @@ class ProcessFault(Fault):
     """Done by the launcher to one process, by PID.
 
     ``kill``: SIGKILL at the start; with ``restart`` the process is started again (a
-    fresh boot) at the end, or at once without an end. ``pause``: SIGSTOP at the start,
+    fresh boot) at the end, or at once without an end; ``restart`` unsaid, the sail's
+    ``restart`` list decides (a process in it is started again the same way), and
+    ``restart = false`` keeps it down whatever the list says. ``pause``: SIGSTOP at the start,
     SIGCONT at the end. ``restart``: SIGTERM and a fresh start at the start.
     """
 
@@ -270,7 +272,7 @@ class ProcessFault(Fault):
     KINDS: ClassVar[tuple[str, ...]] = PROCESS_KINDS
 
     process: str = "sunsensor"
-    restart: bool = False
+    restart: bool | None = None  # kill: None (unsaid) leaves it to the sail's restart list
 
     @property
     def target(self) -> str:
@@ -362,6 +364,10 @@ def from_table(table: Mapping[str, Any], *, source: str = "<fault>", path: str =
     for fld in _REQUIRED.get(kind, ()):
         if fld not in t:
             raise err(fld, f"missing; a {kind!r} fault needs it")
+    if fam is ProcessFault and "process" not in t:
+        # no default: a kill of a process the author did not name is no convenience
+        raise err("process", f"missing; a {kind!r} fault names its process: one of "
+                  f"{', '.join(PROCESS_TARGETS)}")
     start_s = _number(t.get("start_s", 0.0), err, "start_s", lo=0.0)
     end_s = None if "end_s" not in t else _number(t["end_s"], err, "end_s", lo=0.0)
     if "duration_s" in t:

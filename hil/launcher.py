@@ -751,7 +751,8 @@ class Run(Launcher):
         """When a process fault's restart is due (sim ns), or None."""
         if getattr(f, "kind", "") == "restart":
             return int(f.start_ns)
-        if getattr(f, "kind", "") == "kill" and f.restart:
+        if getattr(f, "kind", "") == "kill" and (
+                f.restart or (f.restart is None and self._in_restart_list(f.proc_name))):
             return int(f.start_ns if f.end_ns is None else f.end_ns)
         return None
 
@@ -907,10 +908,12 @@ class Run(Launcher):
                          congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _restart_policy(self, c: Child) -> bool:
-        for sail in self.sc.sails:
-            if c.proc.sail == sail["name"]:
-                return any(c.proc.name == f"{sail['name']}-{k}" for k in sail["restart"])
-        return False
+        return self._in_restart_list(c.proc.name)
+
+    def _in_restart_list(self, name: str) -> bool:
+        """Whether process ``name`` (``sail0-fsw``) is in its sail's ``restart`` list."""
+        return any(name == f"{sail['name']}-{k}" for sail in self.sc.sails
+                   for k in sail["restart"])
 
     def _do_restarts(self, cfg_dir: Path, log_dir: Path) -> None:
         """Start again (fresh boot, same config) the processes whose restart is due."""
@@ -1547,7 +1550,7 @@ class Run(Launcher):
                     f"/can/{ch}/node/fsw/" in name for name in alive)}
                 if not missing and fsw_up == fsw_channels:
                     return
-                dead = self._dead_child()
+                dead = self._dead_child(starting=True)
                 if dead is not None and dead.exit_code in STOPPED_EXIT_CODES:
                     # Ctrl-C on a terminal reaches the children too (see the run loop).
                     cond.wait(STOP_GRACE_S / 10)
@@ -1600,13 +1603,18 @@ class Run(Launcher):
             m.update(last_kib=kib, last_sim_s=sim_ns / 1e9, max_kib=max(m["max_kib"], kib))
         self._memory_file.flush()
 
-    def _dead_child(self) -> Child | None:
+    def _dead_child(self, starting: bool = False) -> Child | None:
+        """A child that died unexpectedly (not one a process fault stopped, nor, once the
+        run is going, one its sail's ``restart`` list brings back: that restart is queued).
+        While ``starting``, every death counts: a process that cannot start would only die
+        again, and the run has no frame yet to restart it at."""
         for c in list(self.children):
             if c.exit_code is None and not c.replaced and c.popen.poll() is not None:
                 c.exit_code = c.popen.returncode
                 if c.expected_exit:
                     continue  # a process fault did it; its restart (if any) is queued
-                if getattr(self, "_restarts", None) is not None and self._restart_policy(c):
+                if (not starting and getattr(self, "_restarts", None) is not None
+                        and self._restart_policy(c)):
                     t = getattr(self, "tick_ns", 0)
                     self.events("process_died", name=c.proc.name, role=c.proc.role,
                                 pid=c.popen.pid, exit_code=c.exit_code, sim_time_ns=t,

@@ -56,7 +56,9 @@ def test_every_catalogue_entry_validates() -> None:
      "does not apply"),
     ({"kind": "stuck", "sail": "sail0", "device": "clock"}, "fault.device", "sun sensor"),
     ({"kind": "led_out", "sail": "sail0"}, "fault.sail", "no led"),
-    ({"kind": "pause", "sail": "sail0", "restart": True}, "fault.restart", "only a 'kill'"),
+    ({"kind": "pause", "sail": "sail0", "process": "actuator", "restart": True},
+     "fault.restart", "only a 'kill'"),
+    ({"kind": "kill", "sail": "sail0"}, "fault.process", "names its process: one of fsw"),
     ({"kind": "dead", "sail": "sail0", "start_s": 5.0, "duration_s": -1.0}, "fault.duration_s",
      "> 0"),
     ({"kind": "dead", "sail": "sail0", "start_s": 5.0, "end_s": 5.0}, "fault.end_s",
@@ -232,3 +234,22 @@ def test_can_message_of_edit_keeps_fd_flags() -> None:
     e = fs.filter(outs, 12 * NS)[0].msg
     assert isinstance(e, can.Message) and e.arbitration_id == 0x240
     assert len(e.data) == len(outs[0].msg.data)
+
+
+def test_a_kill_with_restart_unsaid_follows_the_sails_restart_list(tmp_path: Path) -> None:
+    """``restart = true`` restarts at the fault's end, ``false`` never; unsaid, the sail's
+    ``restart`` list decides, as it does for any other death of its processes."""
+    from hil.faults import from_scenario
+    from hil.launcher import Run
+    from hil.scenario import load
+
+    kill = "[[fault]]\nkind = 'kill'\nsail = 'sail0'\nstart_s = 3\nend_s = 8\n"
+    p = tmp_path / "s.toml"
+    p.write_text("[[sail]]\nname = 'sail0'\nrestart = ['sunsensor']\n"
+                 + kill + "process = 'sunsensor'\n"
+                 + kill + "process = 'sunsensor'\nrestart = false\n"
+                 + kill + "process = 'actuator'\n"
+                 + kill + "process = 'actuator'\nrestart = true\n")
+    sc = load(p)
+    run = Run(sc, tmp_path / "run")
+    assert [run._restart_due(f) for f in from_scenario(sc)] == [8 * NS, None, None, 8 * NS]

@@ -341,3 +341,22 @@ end_s = 11
     assert missed and all(8 * NS <= t <= 11 * NS for t in missed), missed
     rows = [r for r in csv.DictReader((out / "telemetry.csv").open()) if r["body"] == "sail0"]
     assert len(rows) == 18, "a row every tick"
+
+
+def test_a_process_that_dies_while_starting_fails_the_run_even_in_the_restart_list(
+        tmp_path: Path) -> None:
+    """A sail's ``restart`` list brings back a process that dies during the run. One that
+    dies before the run's first frame would only die again: the run fails at once, naming
+    it and its exit code (before, it waited 120 s and said only that the sail was not up)."""
+    (tmp_path / "s.toml").write_text(
+        "[run]\nduration_s = 5\n[outputs]\nreport = false\n[[sail]]\nname = 'sail0'\n"
+        "restart = ['fsw']\n[sail.fsw]\n"
+        f"command = [{sys.executable!r}, '-c', 'import sys; sys.exit(3)']\n")
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "hil", "run", str(tmp_path / "s.toml"),
+                           "--out", str(out)], capture_output=True, text=True, timeout=100)
+    assert proc.returncode == 1, proc.stderr
+    assert time.monotonic() - t0 < 60
+    failure = json.loads((out / "summary.json").read_text())["failure"]
+    assert "sail0-fsw" in failure and "code 3" in failure, failure
