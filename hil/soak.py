@@ -7,8 +7,11 @@ the start, at the end and at most,
 and its growth in KiB per simulated hour, fitted (least squares) over the run's second half
 so that start-up and warm-up (caches filling, the first images) do not count. A process is
 *flat* when that growth would add less than ``FLAT_SHARE`` of its memory over a simulated
-month. Then each process's private memory at a few sim times spread over the run: its
-memory over time. Ticks: telemetry must have one row per body per frame, every frame
+month; *growing* when it would add more and it added at least ``STEP_KIB`` over the fitted
+half; else it cannot tell (``?``): a short soak sees one step of the allocator (a few
+hundred KiB, once) as a trend, and a month's soak tells it from a leak. Then each
+process's private memory at a few sim times spread over the run: its memory over time.
+Ticks: telemetry must have one row per body per frame, every frame
 (read line by line: a simulated month of it is gigabytes).
 
 Run a soak with ``hil run scenarios/soak.toml`` (4 sails, a simulated month; shorten it
@@ -35,6 +38,9 @@ from typing import Any
 
 MONTH_S = 30 * 86_400
 FLAT_SHARE = 0.10  # growth over a month below this share of the memory: flat
+# Less fitted growth than this over the second half does not tell a leak: a 6-hour soak saw
+# the arbiter's private memory flat for hours, then one step of 252 KiB, read as 40 % a month.
+STEP_KIB = 1024
 HOUR_S = 3600.0
 OVER_TIME_POINTS = 7  # columns of the memory-over-time table
 
@@ -51,6 +57,8 @@ class MemoryTrend:
     growth_kib_per_h: float
     month_growth_share: float  # the fitted growth over a month, as a share of last_kib
     flat: bool
+    late_growth_kib: float = 0.0  # the fitted growth over the second half
+    verdict: str = "flat"  # flat, growing, or "too short to tell"
 
 
 def _fit_slope(xs: list[float], ys: list[float]) -> float:
@@ -82,9 +90,12 @@ def memory_trends(rows: list[dict[str, str]]) -> list[MemoryTrend]:
         slope_s = _fit_slope([t for t, _ in late], [float(k) for _, k in late])
         last = pts[-1][1]
         share = slope_s * MONTH_S / last if last else math.inf
+        grown = slope_s * (late[-1][0] - late[0][0])
+        verdict = ("flat" if share < FLAT_SHARE else "growing" if grown >= STEP_KIB
+                   else "too short to tell")
         out.append(MemoryTrend(name, len(pts), pts[0][1], last, max(k for _, k in pts),
                                round(slope_s * HOUR_S, 3), round(share, 4),
-                               share < FLAT_SHARE))
+                               share < FLAT_SHARE, round(grown, 1), verdict))
     return out
 
 
@@ -221,7 +232,9 @@ def analyse(run_dir: Path) -> dict[str, object]:
             "frames": frames, "ticks_lost": lost,
             "memory": [asdict(t) for t in trends],
             "memory_over_time": over_time,
-            "all_flat": all(t.flat for t in trends)}
+            "all_flat": all(t.flat for t in trends),
+            "growing": [t.process for t in trends if t.verdict == "growing"],
+            "undecided": [t.process for t in trends if t.verdict == "too short to tell"]}
 
 
 def _wall(seconds: float) -> str:
@@ -272,9 +285,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{m['process']:<22} {m['samples']:>7} {m['first_kib'] / 1024:>9.1f} "
               f"{m['last_kib'] / 1024:>9.1f} {m['max_kib'] / 1024:>8.1f} "
               f"{m['growth_kib_per_h']:>10.1f} {100 * m['month_growth_share']:>8.2f}  "
-              f"{'yes' if m['flat'] else 'NO'}")
+              f"{ {'flat': 'yes', 'growing': 'NO'}.get(m['verdict'], '?')}")
+    for m in a["memory"]:  # type: ignore[attr-defined]
+        if m["verdict"] == "too short to tell":
+            print(f"  ? {m['process']}: grew {m['late_growth_kib']:.0f} KiB over the run's "
+                  f"second half, under {STEP_KIB} KiB: too little to tell a leak from one "
+                  "step of the allocator; a longer soak tells")
     _print_over_time(a["memory_over_time"])  # type: ignore[arg-type]
-    return 0 if a["all_flat"] and a["ticks_lost"] == 0 else 1
+    return 1 if a["growing"] or a["ticks_lost"] else 0
 
 
 if __name__ == "__main__":

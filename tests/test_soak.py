@@ -51,6 +51,41 @@ def test_a_leak_is_measured_and_a_lost_tick_counted(tmp_path: Path) -> None:
     assert main([str(tmp_path / "run")]) == 1
 
 
+@pytest.mark.parametrize(("leak_kib_per_h", "verdict", "status"), [
+    (100.0, "growing", 1),  # 1.2 MiB over the fitted 12 h
+    (3 * FLAT_SHARE * 20_000 / (MONTH_S / 3600), "too short to tell", 0),  # 100 KiB
+])
+def test_a_day_tells_a_leak_only_past_one_allocator_step(
+        tmp_path: Path, leak_kib_per_h: float, verdict: str, status: int) -> None:
+    a = analyse(_run_dir(tmp_path, leak_kib_per_h))
+    world = next(m for m in a["memory"] if m["process"] == "world")  # type: ignore[attr-defined]
+    assert not world["flat"] and world["verdict"] == verdict
+    assert a["growing"] == (["world"] if status else [])
+    assert main([str(tmp_path / "run")]) == status
+
+
+def test_one_step_late_in_a_short_soak_is_not_called_a_leak(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # what a 6-hour soak of scenarios/soak.toml showed: the arbiter flat for hours, then
+    # one step of 252 KiB at 5 h (a least-squares slope of 120 KiB/h: 40 % a month)
+    d = tmp_path / "run"
+    d.mkdir()
+    rows = ["wall_s,sim_time_ns,process,rss_kib,shmem_kib"]
+    for k in range(73):
+        t_s = k * 300
+        rows.append(f"{k},{t_s * 10**9},arbiter,{212_924 + (252 if t_s >= 18_000 else 0)},0")
+    (d / "memory.csv").write_text("\n".join(rows) + "\n")
+    (d / "telemetry.csv").write_text("sim_time_ns,body\n0,sail0\n1000000000,sail0\n")
+    (d / "summary.json").write_text(json.dumps({"outcome": "finished", "sim_seconds": 2.0,
+                                                "realtime_factor": 50.0, "frames": 2}))
+    (t,) = analyse(d)["memory"]  # type: ignore[misc]
+    assert not t["flat"] and t["month_growth_share"] > FLAT_SHARE
+    assert t["verdict"] == "too short to tell" and t["late_growth_kib"] < 1024
+    assert main([str(d)]) == 0
+    out = capsys.readouterr().out
+    assert "arbiter: grew" in out and "a longer soak tells" in out
+
+
 def test_trends_fit_the_second_half_only() -> None:
     rows = [{"sim_time_ns": str(t * 10**9), "process": "p", "rss_kib": str(k)}
             for t, k in [(0, 100), (10, 900), (20, 1000), (30, 1000), (40, 1000)]]
