@@ -49,8 +49,8 @@ def realtime_warnings(sc: Scenario) -> list[str]:
             out.append(
                 f"real time at {factor:g}x: {sail['name']}'s sun record comes "
                 f"{latency_ms:g} ms of sim time after its tick, {latency_ms / factor:.2f} ms "
-                f"of wall time, but the bench takes about {REALTIME_ANSWER_MS:g} ms to send "
-                "the clock's follow-up: the record may come first and the flight software "
+                f"of wall time, but the bench may take up to {REALTIME_ANSWER_MS:g} ms to "
+                "send the clock's follow-up: the record may come first and the flight software "
                 f"see its second out of the ICD's order (at most "
                 f"{latency_ms / REALTIME_ANSWER_MS:g}x keeps it)")
     return out

@@ -116,6 +116,15 @@ def test_dbc_loads_strict_and_is_a_can_bus_with_seven_nodes() -> None:
     assert database.dbc.attributes["BusType"].value == "CAN FD"
 
 
+def test_icd_page_names_the_dbcs_version() -> None:
+    # "raise the DBC VERSION and update this page": the page's heading went stale at 1.1
+    version = re.search(r'^VERSION "ants-sail-icd ([0-9.]+)"', dbc_path().read_text(
+        encoding="ascii"), re.M)
+    assert version is not None
+    heading = ICD_MD.read_text(encoding="utf-8").splitlines()[0]
+    assert heading.endswith(f"(ICD {version.group(1)})"), heading
+
+
 def test_ids_and_names_unique_in_the_text() -> None:
     # cantools would silently keep one of two BO_ with the same id, so read the text too.
     text = dbc_path().read_text(encoding="ascii")
