@@ -677,6 +677,7 @@ class Run(Launcher):
         # once the next tick comes (it may reach us after them), or the run ends.
         self._undated: list[tuple[int, str, dict[str, Any]]] = []
         self.finished = threading.Event()
+        self.stop_signal: list[str] = []  # the signal that stopped the run, in words
         # Faults: (id, fault) in the order they were declared or injected; the world's last
         # clock tick; restarts due (sim ns, process name, down since sim ns).
         self.fault_schedule: list[tuple[int, Any]] = []
@@ -1343,7 +1344,7 @@ class Run(Launcher):
         duration_ns = round(self.sc.data["run"]["duration_s"] * 1e9)
         progress = Progress(duration_ns, self.progress_stream)
         self.wall_start = time.monotonic()
-        prev_handlers = _install_signal_handlers(self.stop_requested)
+        prev_handlers = _install_signal_handlers(self.stop_requested, self.stop_signal)
         status_cond = threading.Condition()
         self._wake = status_cond
         alive: set[str] = set()
@@ -1461,7 +1462,9 @@ class Run(Launcher):
                         break
                     if self.stop_requested.is_set():
                         self.outcome = "interrupted"
-                        self.failure = "stopped by the user (Ctrl-C)"
+                        self.failure = ("stopped by the user ("
+                                        + (self.stop_signal[0] if self.stop_signal
+                                           else "Ctrl-C") + ")")
                         self.events("interrupted")
                         break
                 progress.update(st.sim_time_ns if st else 0, force=True)
@@ -1801,12 +1804,21 @@ class Run(Launcher):
         return self.bus_stats
 
 
-def _install_signal_handlers(stop: threading.Event) -> dict[int, Any]:
+def _install_signal_handlers(stop: threading.Event, got: list[str] | None = None
+                             ) -> dict[int, Any]:
+    """SIGINT and SIGTERM set ``stop``; the first one's words go into ``got``."""
     if threading.current_thread() is not threading.main_thread():
         return {}
     prev: dict[int, Any] = {}
+    words = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}
+
+    def handler(signum: int, _frame: Any) -> None:
+        if got is not None and not got:
+            got.append(words.get(signal.Signals(signum), signal.Signals(signum).name))
+        stop.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        prev[sig] = signal.signal(sig, lambda *_: stop.set())
+        prev[sig] = signal.signal(sig, handler)
     return prev
 
 

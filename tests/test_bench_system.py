@@ -225,10 +225,12 @@ def test_candump_from_a_run_folder_watches_the_live_bus(hil_bench) -> None:  # t
     assert r.returncode == 2 and "that run has ended" in r.stderr
 
 
-@pytest.mark.parametrize(("to_group", "when"), [(False, "run_start"), (True, "run_start"),
-                                               (True, "process_start")],
-                         ids=["launcher", "terminal", "terminal-while-starting"])
-def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path, to_group: bool, when: str) -> None:
+@pytest.mark.parametrize(("to_group", "when", "sig"), [
+    (False, "run_start", signal.SIGINT), (True, "run_start", signal.SIGINT),
+    (True, "process_start", signal.SIGINT), (False, "run_start", signal.SIGTERM)],
+    ids=["launcher", "terminal", "terminal-while-starting", "sigterm"])
+def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path, to_group: bool, when: str,
+                                      sig: signal.Signals) -> None:
     # "terminal": a Ctrl-C on a terminal reaches the whole foreground process group, the
     # children with the launcher; a child that stopped for it is no process death.
     out = tmp_path / "run"
@@ -249,9 +251,9 @@ def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path, to_group: bool, when: str)
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=0.2)  # wakes at once if it exits
         if to_group:
-            os.killpg(proc.pid, signal.SIGINT)  # its own session: only what this test started
+            os.killpg(proc.pid, sig)  # its own session: only what this test started
         else:
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -262,6 +264,9 @@ def test_ctrl_c_stops_the_run_cleanly(tmp_path: Path, to_group: bool, when: str)
     assert summary["outcome"] == "interrupted"
     if when == "process_start":  # the first device is up, the others are still coming
         assert summary["failure"] == "stopped by the user while starting"
+    else:  # which signal it was, in words
+        assert summary["failure"] == ("stopped by the user (SIGTERM)" if sig == signal.SIGTERM
+                                      else "stopped by the user (Ctrl-C)")
     assert not any(_alive(p["pid"]) for p in summary["processes"])
     assert "stopped by the user" in err
 
