@@ -1643,7 +1643,9 @@ class Run(Launcher):
         """``summary.json``: the figures of the run."""
         self._date_the_rest()
         st = self.world_status
-        sim_s = st.sim_time_ns / 1e9 if st else 0.0
+        # The world's status comes every so often; a run that stops between two has its
+        # truth further on (a death was reported at a sim time past the summary's).
+        sim_s = max(st.sim_time_ns if st else 0, getattr(self, "last_sim_ns", 0)) / 1e9
         started = self.run_wall_start or self.wall_start
         wall = max(self.wall_end - started, 1e-9)
 

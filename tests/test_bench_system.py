@@ -204,6 +204,9 @@ def test_a_killed_process_is_reported_and_nothing_is_left_behind(hil_bench) -> N
     s = bench.run.summary
     assert s["outcome"] == "failed"
     assert "sail0-fsw" in s["failure"] and "code -9" in s["failure"]
+    # the summary's sim time is as far as the truth went, not behind the death's
+    died_at = float(s["failure"].split("at sim time ")[1].split(" s")[0])
+    assert s["sim_seconds"] >= died_at
     pids = [c.popen.pid for c in bench.run.children]
     assert bench.run.arbiter is not None
     assert not any(_alive(p) for p in [*pids, bench.run.arbiter.pid])
