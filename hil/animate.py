@@ -331,10 +331,11 @@ def animate(run_dir: Path, out: Path | None = None, *, max_frames: int = 600, fp
             writer: Callable[..., Any] | None = None) -> Path:
     """Write the run's animation and return its path (MP4, else GIF, else a PNG folder).
 
-    ``out`` defaults to ``RUN_DIR/report/animation.mp4``; a fallback keeps its stem with
-    ``.gif`` or ``_frames/``. One frame per telemetry tick, at most ``max_frames`` (evenly
-    sampled), ``fps`` frames per second; the last frame is also written as
-    ``<stem>_poster.png``. ``writer`` replaces ``cv2.VideoWriter`` (tests).
+    ``out`` defaults to ``RUN_DIR/report/animation.mp4``; one ending in ``.gif`` asks for
+    an animated GIF; a fallback keeps its stem with ``.gif`` or ``_frames/``. One frame per
+    telemetry tick, at most ``max_frames`` (evenly sampled), ``fps`` frames per second;
+    the last frame is also written as ``<stem>_poster.png``. ``writer`` replaces
+    ``cv2.VideoWriter`` (tests).
 
     :raises ReportError: the run folder is missing or corrupt (the file is named).
     """
@@ -349,9 +350,12 @@ def animate(run_dir: Path, out: Path | None = None, *, max_frames: int = 600, fp
     poster = out.with_name(out.stem + "_poster.png")
     make = writer if writer is not None else cv2.VideoWriter
     mp4 = out.with_suffix(".mp4")
-    vw = make(str(mp4), cv2.VideoWriter.fourcc(*"mp4v"), float(fps), (WIDTH, HEIGHT))
     last = None
-    if vw.isOpened():
+    if out.suffix.lower() == ".gif":  # asked for by name: no video encoder tried
+        result, _, last = _fallback(out, n, draw, fps, stream)
+        what = "animated GIF"
+    elif (vw := make(str(mp4), cv2.VideoWriter.fourcc(*"mp4v"), float(fps),
+                     (WIDTH, HEIGHT))).isOpened():
         try:
             for k in range(n):
                 last = draw(k)

@@ -368,6 +368,18 @@ def test_without_an_encoder_the_animation_is_a_gif(synthetic: Path, tmp_path: Pa
         assert getattr(im, "n_frames", 1) == 12
 
 
+def test_an_out_ending_in_gif_gets_a_gif(synthetic: Path, tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    from PIL import Image
+
+    out = animate(synthetic, tmp_path / "anim.gif", max_frames=6)
+    assert out == tmp_path / "anim.gif" and not (tmp_path / "anim.mp4").exists()
+    assert out.read_bytes()[:4] == b"GIF8" and "animated GIF" in capsys.readouterr().err
+    with Image.open(out) as im:
+        assert getattr(im, "n_frames", 1) == 6
+    assert (tmp_path / "anim_poster.png").exists()
+
+
 def _corrupt(kind: str, run: Path) -> str:
     if kind == "summary-json":
         (run / "summary.json").write_text('{"outcome": "finished", ')
