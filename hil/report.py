@@ -278,8 +278,8 @@ def _load_candump(path: Path, notes: list[str]) -> list[CanFrame]:
             if _cut_short(text, n, lines):
                 notes.append(f"{path.name}: the last line ({n}) is incomplete and was ignored")
                 continue
-            raise ReportError(f"{path}: line {n} is not a candump log line ({exc}): "
-                              f"{line[:80]!r}") from None
+            # the parser's words name the line's text and what is wrong with it
+            raise ReportError(f"{path}: line {n}: {exc}") from None
     return frames
 
 

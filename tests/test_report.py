@@ -393,9 +393,10 @@ def _corrupt(kind: str, run: Path) -> str:
         (run / "telemetry.csv").write_text("time,who\n1,2\n")
         return "telemetry.csv: header lacks column(s) sim_time_ns"
     if kind == "candump":
+        n = len((run / "can" / "a.log").read_text().splitlines()) + 1
         with (run / "can" / "a.log").open("a") as f:
             f.write("this is not a frame\n")
-        return "a.log: line"
+        return f"a.log: line {n}: not a candump log line: 'this is not a frame' ("  # said once
     if kind == "events":
         with (run / "events.jsonl").open("a") as f:
             f.write("{broken\n")
