@@ -36,6 +36,7 @@ import collections
 import contextlib
 import csv
 import ctypes
+import errno
 import json
 import math
 import os
@@ -241,7 +242,8 @@ class Launcher:
         except OSError as exc:  # a command of the user's not found, not executable, …
             log.close()
             raise RunError(f"process {p.name} ({p.role}) could not be started: "
-                           f"{shlex.join(cmd)}: {exc.strerror or exc}") from None
+                           f"{shlex.join(cmd)}: {exc.strerror or exc}"
+                           f"{_missing_interpreter(cmd[0], exc)}") from None
         child = Child(p, popen, log)
         self.children.append(child)
         return child
@@ -249,9 +251,9 @@ class Launcher:
     def missing_programs(self) -> list[str]:
         """What is wrong with the scenario's own flight-software commands before anything
         starts: a program that is neither on PATH nor an executable file."""
-        return [f"sail {sail['name']}: fsw.command {shlex.join(cmd)}: {cmd[0]!r} is not a "
-                f"program on PATH nor an executable file"
-                for sail in self.sc.sails if (cmd := sail["fsw"]["command"])
+        return [f"{self.sc.source}: sail[{i}].fsw.command: {shlex.join(cmd)}: {cmd[0]!r} is "
+                f"not a program on PATH nor an executable file"
+                for i, sail in enumerate(self.sc.sails) if (cmd := sail["fsw"]["command"])
                 and shutil.which(cmd[0]) is None]
 
     def _user_fsw_command(self, p: Proc) -> list[str] | None:
@@ -1804,6 +1806,25 @@ class Run(Launcher):
 
     def _bus_stats(self) -> dict[str, dict[str, Any]]:
         return self.bus_stats
+
+
+def _missing_interpreter(program: str, exc: OSError) -> str:
+    """Why exec found no file where the program is there: its ``#!`` interpreter is
+    missing (the kernel's ENOENT names neither)."""
+    path = shutil.which(program)
+    if exc.errno != errno.ENOENT or path is None:
+        return ""
+    try:
+        with open(path, "rb") as fh:
+            first = fh.readline(256)
+    except OSError:
+        return ""
+    if not first.startswith(b"#!"):
+        return ""
+    interpreter = first[2:].decode(errors="replace").split()
+    if not interpreter:
+        return " (its #! line names no interpreter)"
+    return f" (the interpreter on its #! line, {interpreter[0]}, is not there)"
 
 
 def _install_signal_handlers(stop: threading.Event, got: list[str] | None = None

@@ -100,6 +100,7 @@ def test_a_command_that_is_not_a_program_is_refused_before_anything_starts(
         tmp_path: Path) -> None:
     r = _hil_run(tmp_path / "run", ["pythn", str(EXAMPLE)])
     assert r.returncode == 2, r.stderr
+    assert "sail[0].fsw.command: pythn" in r.stderr  # the field, as other errors name it
     assert "'pythn' is not a program on PATH nor an executable file" in r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "run").exists()
 
@@ -114,6 +115,7 @@ def test_a_program_that_cannot_be_started_fails_the_run_and_stops_the_rest(
     r = _hil_run(out, [str(bad)])
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
     assert "process sail0-fsw (fsw) could not be started" in r.stderr
+    assert "the interpreter on its #! line, /nonexistent/python, is not there" in r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["outcome"] == "failed" and "could not be started" in summary["failure"]
     started = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
