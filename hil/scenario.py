@@ -50,6 +50,7 @@ class ScenarioError(HilError):
     def __init__(self, source: str, path: str, message: str) -> None:
         self.source = source
         self.path = path
+        self.message = message
         super().__init__(f"{source}: {path}: {message}" if path else f"{source}: {message}")
 
 
@@ -489,17 +490,22 @@ def _path(parts: Sequence[str]) -> str:
     return out
 
 
-def apply_override(doc: dict[str, Any], parts: list[str], value: Any, text: str) -> None:
-    """Set ``doc[parts...] = value`` in the raw (unvalidated) document, creating tables."""
+def apply_override(doc: dict[str, Any], parts: list[str], value: Any, text: str) -> list[str]:
+    """Set ``doc[parts...] = value`` in the raw (unvalidated) document, creating tables;
+    the fields it set, as the error messages write them (``sail[0].fsw.theta_deg``)."""
     node: Any = doc
+    parts = list(parts)
     for i, part in enumerate(parts[:-1]):
         nxt = parts[i + 1]
         if isinstance(node, list) and part == "*":  # every item: sail.*.fsw.theta_deg=-20
+            done: list[str] = []
             for k in range(len(node)):
-                apply_override(doc, [*parts[:i], str(k), *parts[i + 1:]], value, text)
-            return
+                done += apply_override(doc, [*parts[:i], str(k), *parts[i + 1:]], value, text)
+            return done
         if isinstance(node, list):
-            node = node[_list_item(node, part, _path(parts[: i + 1]), text)]
+            k = _list_item(node, part, _path(parts[: i + 1]), text)
+            parts[i] = str(k)  # an item by its name: the index its errors give
+            node = node[k]
             continue
         if not isinstance(node, dict):
             raise ScenarioError("--set", text, f"{_path(parts[:i])} is not a table")
@@ -508,11 +514,14 @@ def apply_override(doc: dict[str, Any], parts: list[str], value: Any, text: str)
         node = node[part]
     last = parts[-1]
     if isinstance(node, list):
-        node[_list_item(node, last, _path(parts), text)] = value
+        k = _list_item(node, last, _path(parts), text)
+        node[k] = value
+        parts[-1] = str(k)
     elif isinstance(node, dict):
         node[last] = value
     else:
         raise ScenarioError("--set", text, f"{_path(parts[:-1])} is not a table")
+    return [_path(parts)]
 
 
 @dataclass
@@ -553,10 +562,19 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scena
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(source, "", f"not valid TOML: {exc}") from None
+    set_by: dict[str, str] = {}  # field → the override that set it (the last one wins)
     for text_ in overrides:
         parts, value = parse_override(text_)
-        apply_override(doc, parts, value, text_)
-    sc = validate(doc, source)
+        for fld in apply_override(doc, parts, value, text_):
+            set_by[fld] = text_
+    try:
+        sc = validate(doc, source)
+    except ScenarioError as exc:
+        setter = set_by.get(exc.path)
+        if setter is None:
+            raise
+        # the bad value came from the command line, not from the file
+        raise ScenarioError("--set", setter, f"{exc.path}: {exc.message}") from None
     sc.overrides = list(overrides)
     return sc
 

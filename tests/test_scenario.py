@@ -106,7 +106,9 @@ def test_overrides_as_the_messages_write_fields_and_items_by_name(tmp_path: Path
     # the message a bad value gets names the field the way --set takes it
     with pytest.raises(ScenarioError, match=r"sail\[1\]\.r_au: got -1") as err:
         load(path, ["sail[1].r_au=-1"])
-    assert load(path, [str(err.value).split(": ")[1] + "=2"]).sails[1]["r_au"] == 2.0
+    assert str(err.value).startswith("--set: sail[1].r_au=-1: ")  # the override, not the file
+    field = str(err.value).split(": got")[0].rsplit(": ", 1)[1]
+    assert load(path, [field + "=2"]).sails[1]["r_au"] == 2.0
     with pytest.raises(ScenarioError, match=r"sail\[5\]: no item '5'; the list has 2 "
                                             r"\(indices 0 … 1, or by name: sail0, sail1\)"):
         load(path, ["sail[5].r_au=2"])
