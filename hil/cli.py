@@ -664,7 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
     for cmd in COMMANDS:
         p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
         cmd.add_arguments(p)
-        p.set_defaults(func=cmd.run)
+        p.set_defaults(func=cmd.run, command_parser=p)
     return parser
 
 
@@ -679,7 +679,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    # The subcommand's parser leaves options it does not know to the top level, whose
+    # parse_args would then show `usage: hil COMMAND ...`; they are the subcommand's
+    # mistake, so its usage and name go with the error.
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        getattr(args, "command_parser", parser).error(
+            f"unrecognized arguments: {' '.join(unknown)}")
     if not hasattr(args, "func"):
         parser.print_help(sys.stderr)
         return 2
