@@ -381,6 +381,19 @@ def default_out(name: str, root: str | Path = "runs") -> Path:
     return out
 
 
+def make_out_folder(path: Path, option: str = "--out") -> None:
+    """Create the output folder ``path`` (and its parents) before any work is done, so
+    that a path that cannot be one is a :class:`ConfigError` (status 2) naming it and the
+    system's reason, not a traceback later on."""
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{option} {path}: is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{option} {path}: cannot create the folder: "
+                          f"{exc.strerror or exc}") from None
+
+
 def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario file, e.g. scenarios/demo.toml")
     p.add_argument("--out", metavar="DIR",
@@ -418,7 +431,7 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     name = sc.data["run"]["name"]
     out = Path(args.out) if args.out else default_out(name)
-    if out.exists() and any(out.iterdir()):
+    if out.is_dir() and any(out.iterdir()):
         print(f"hil run: {out} exists and is not empty; give another --out", file=sys.stderr)
         return 2
     from hil.topology import realtime_warnings
@@ -430,6 +443,7 @@ def _run(args: argparse.Namespace) -> int:
         for m in missing:
             print(f"hil run: {m}", file=sys.stderr)
         return 2
+    make_out_folder(out)
     status = run.execute()
     s: dict[str, Any] = run.summary
     print(f"hil run: {s['outcome']} — {s['sim_seconds']:.1f} sim s in {s['wall_seconds']:.2f} "
@@ -543,6 +557,7 @@ def _render(args: argparse.Namespace) -> int:
             print(f"hil render: --pose {item!r}: expected KEY=NUMBER with KEY one of board_deg, "
                   "board_m, pan_a_deg, pan_b_deg", file=sys.stderr)
             return 2
+    make_out_folder(Path(args.out))  # before the world is advanced, which can take long
     try:
         rendered, common = render(sc, args.sail, args.device, args.at, opts, sys.stderr)
     except HilError as exc:

@@ -45,3 +45,30 @@ def test_a_misspelt_option_gets_the_subcommands_usage_not_the_top_levels() -> No
     # before any subcommand it is the top level's
     out = hil("--bogus")
     assert_usage_error(out, "hil: error: unrecognized arguments: --bogus")
+
+
+# -- output folders -----------------------------------------------------------------------
+
+DEMO = str(ROOT / "scenarios" / "demo.toml")
+RUN = ["run", SINGLE, "--set", "run.duration_s=5", "--no-report"]
+RENDER = ["render", DEMO, "--sail", "0", "--device", "sunsensor", "--at", "60"]
+
+
+def test_an_out_that_is_a_file_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("mine\n")
+    for argv in (RUN, RENDER):
+        assert_usage_error(hil(*argv, "--out", str(afile)),
+                           f"--out {afile}: is a file, not a folder")
+    assert afile.read_text() == "mine\n"
+
+
+def test_an_out_that_cannot_be_created_gives_the_systems_reason(tmp_path: Path) -> None:
+    under_a_file = tmp_path / "afile" / "x"
+    under_a_file.parent.write_text("")
+    for argv in (RUN, RENDER):
+        assert_usage_error(hil(*argv, "--out", str(under_a_file)),
+                           f"--out {under_a_file}: cannot create the folder: Not a directory")
+        # /proc takes no new folders (mkdir says ENOENT there)
+        assert_usage_error(hil(*argv, "--out", "/proc/x"),
+                           "--out /proc/x: cannot create the folder: No such file or directory")
