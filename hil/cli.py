@@ -532,7 +532,8 @@ def _render_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field (repeatable)")
     p.add_argument("--pose", action="append", default=[], metavar="KEY=VALUE",
-                   help="the stereo rig's pose: board_deg, board_m, pan_a_deg, pan_b_deg")
+                   help="the stereo rig's pose: board_deg, board_m, pan_a_deg, pan_b_deg "
+                        "(--device stereo-a or stereo-b only)")
 
 
 def _render(args: argparse.Namespace) -> int:

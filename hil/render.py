@@ -218,6 +218,8 @@ NO_IMAGE = {
 }
 # Renderers of a device's other mode or part: the device the sail must carry.
 CARRIER = {"flash": "sunsensor", "stereo-a": "stereo", "stereo-b": "stereo"}
+# Renderers that take a pose (``opts``, ``hil render --pose``); the others have none.
+POSED = ("stereo-a", "stereo-b")
 
 
 # Physics steps advanced between progress lines: about half a second of wall time here.
@@ -251,6 +253,9 @@ def render(sc: Scenario, sail: str, device: str, at_s: float,
         hint = f"{NO_IMAGE[device]}; " if device in NO_IMAGE else ""
         raise RenderError(f"--device {device!r}: no renderer; {hint}expected one of "
                           f"{', '.join(sorted(RENDERERS))}")
+    if opts and device not in POSED:
+        raise RenderError(f"--pose: --device {device} has no pose to set; only "
+                          f"{' and '.join(POSED)} (the stereo rig's cameras) take one")
     if CARRIER.get(device, device) not in kinds:
         raise RenderError(f"--device {device!r}: sail {sail!r} does not carry it (its devices: "
                           f"{', '.join(kinds)})")
@@ -316,4 +321,4 @@ def write(out_dir: Path, stem: str, rendered: Rendered, common: dict[str, Any]) 
     return [png, preview, sidecar]
 
 
-__all__ = ["RENDERERS", "RenderError", "Rendered", "SunSensorParams", "render", "write"]
+__all__ = ["POSED", "RENDERERS", "RenderError", "Rendered", "SunSensorParams", "render", "write"]

@@ -42,11 +42,15 @@ def test_sun_sensor_image_puts_the_spot_where_tan_alpha_says(tmp_path: Path) -> 
     (["--sail", "7", "--device", "sunsensor"], "0 … 1"),
     (["--sail", "nobody", "--device", "sunsensor"], "no such sail"),
     (["--sail", "0", "--device", "radar"], "no renderer"),
+    # a pose where there is none to set is not ignored
+    (["--sail", "0", "--device", "sunsensor", "--pose", "board_deg=90"],
+     "--pose: --device sunsensor has no pose to set; only stereo-a and stereo-b"),
 ])
 def test_bad_requests_exit_2_with_a_message(args: list[str], words: str, tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["render", DEMO, *args, "--at", "1", "--out", str(tmp_path)]) == 2
     assert words in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing written
 
 
 OPTICAL = str(ROOT / "scenarios" / "optical-link.toml")
