@@ -154,10 +154,22 @@ def parse_frame(text: str) -> can.Message:
 # -- shared options -------------------------------------------------------------------------
 
 
+def tcp_port(text: str) -> int:
+    """An argparse ``type``: a TCP port, 1 … 65535 (else a usage error, status 2)."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = 0
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a TCP port 1 … 65535, got {text!r}")
+    return port
+
+
 def _add_bus_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("channel", help="bus name, e.g. sail0")
     p.add_argument("--endpoint", help="arbiter endpoint tcp/127.0.0.1:PORT (else CAN_CONFIG)")
-    p.add_argument("--port", type=int, help="short for --endpoint tcp/127.0.0.1:PORT")
+    p.add_argument("--port", type=tcp_port,
+                   help="short for --endpoint tcp/127.0.0.1:PORT")
     p.add_argument("--run", help="run id (else CAN_CONFIG, $ANTS_HIL_RUN, or 'dev')")
     p.add_argument("--node", help="node name on the bus (default: generated)")
     p.add_argument("--from", dest="run_dir", metavar="RUN_DIR",
@@ -195,8 +207,16 @@ def live_bus_address(run_dir: str) -> tuple[str, str]:
     return str(ready["endpoint"]), str(ready["run"])
 
 
-def _open_bus(args: argparse.Namespace, **extra: Any) -> can.BusABC:
-    """A hil bus from the options given, the rest from CAN_CONFIG / config files / env."""
+def _bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The hil bus's settings from the options given, with its endpoint found as
+    :class:`~hil.vcan.interface.HilBus` finds it (the options, else CAN_CONFIG / config
+    files, else ``$ANTS_HIL_ENDPOINT``) and checked before anything connects: none at all,
+    or one off loopback (the bench's network rule), is a :class:`ConfigError`."""
+    import os
+
+    from envsim.wire import NetworkRuleError, loopback_endpoint, zenoh_config
+    from hil.vcan.interface import ENV_ENDPOINT
+
     kwargs: dict[str, Any] = {k: getattr(args, k) for k in ("endpoint", "port", "run", "node")
                               if getattr(args, k) is not None}
     if getattr(args, "run_dir", None):
@@ -204,7 +224,33 @@ def _open_bus(args: argparse.Namespace, **extra: Any) -> can.BusABC:
             raise ConfigError("--from takes the endpoint and run id from the run folder: "
                               "give it without --endpoint, --port and --run")
         kwargs["endpoint"], kwargs["run"] = live_bus_address(args.run_dir)
-    return can.Bus(interface="hil", channel=args.channel, **kwargs, **extra)
+    try:
+        cfg = can.util.load_config(config={"interface": "hil", "channel": args.channel,
+                                           **kwargs})
+    except ValueError as exc:  # e.g. CAN_CONFIG that is not JSON
+        raise ConfigError(f"the bus settings (CAN_CONFIG or a python-can config file): {exc}"
+                          ) from None
+    endpoint, port = cfg.get("endpoint"), cfg.get("port")
+    try:
+        if endpoint is None and port is not None:
+            endpoint = loopback_endpoint(int(port))
+        if endpoint is None:
+            endpoint = os.environ.get(ENV_ENDPOINT)
+        if endpoint is None:
+            raise ConfigError(
+                "no bus to join: give --endpoint tcp/127.0.0.1:PORT (or --port PORT, or --from "
+                "RUN_DIR), or export the CAN_CONFIG that `hil canbus "
+                f"{args.channel}` prints (or ${ENV_ENDPOINT})")
+        zenoh_config(connect=[str(endpoint)], mode="client")  # the network rule
+    except NetworkRuleError as exc:
+        raise ConfigError(str(exc)) from None
+    kwargs["endpoint"] = str(endpoint)
+    return kwargs
+
+
+def _open_bus(args: argparse.Namespace, **extra: Any) -> can.BusABC:
+    """A hil bus from the options given, the rest from CAN_CONFIG / config files / env."""
+    return can.Bus(interface="hil", channel=args.channel, **_bus_kwargs(args), **extra)
 
 
 def _sigterm_as_interrupt() -> None:

@@ -72,3 +72,42 @@ def test_an_out_that_cannot_be_created_gives_the_systems_reason(tmp_path: Path) 
         # /proc takes no new folders (mkdir says ENOENT there)
         assert_usage_error(hil(*argv, "--out", "/proc/x"),
                            "--out /proc/x: cannot create the folder: No such file or directory")
+
+
+# -- bus tools: candump, cansend, bridge --------------------------------------------------
+
+
+def no_bus_settings(tmp_path: Path) -> dict[str, str]:
+    """The environment without any hil bus setting: no CAN_CONFIG, no $ANTS_HIL_*, and a
+    home with no python-can config file."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("CAN_CONFIG", "CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE")
+           and not k.startswith("ANTS_HIL_")}
+    env["HOME"] = str(tmp_path)
+    return env
+
+
+def test_cansend_with_no_bus_configured_is_a_usage_error(tmp_path: Path) -> None:
+    out = hil("cansend", "sail0", "123#DEADBEEF", env=no_bus_settings(tmp_path))
+    assert_usage_error(out, "hil cansend: error: no bus to join: give --endpoint "
+                            "tcp/127.0.0.1:PORT", "CAN_CONFIG")
+
+
+def test_an_endpoint_off_loopback_is_refused_before_anything_connects(tmp_path: Path) -> None:
+    env = no_bus_settings(tmp_path)
+    for argv, bad in [
+        (["cansend", "sail0", "--endpoint", "tcp/10.0.0.1:7447", "123#DEADBEEF"],
+         "tcp/10.0.0.1:7447"),
+        (["candump", "sail0", "--endpoint", "udp/127.0.0.1:7447"], "udp/127.0.0.1:7447"),
+        (["bridge", "sail0", "--endpoint", "tcp/0.0.0.0:7447", "--to", "virtual:x"],
+         "tcp/0.0.0.0:7447"),
+    ]:
+        assert_usage_error(hil(*argv, env=env), f"endpoint {bad!r} is not allowed",
+                           "tcp/127.0.0.1:<port>")
+    # the same rule for an endpoint from CAN_CONFIG
+    env["CAN_CONFIG"] = '{"interface": "hil", "endpoint": "tcp/192.168.1.2:7447"}'
+    assert_usage_error(hil("cansend", "sail0", "123#00", env=env),
+                       "endpoint 'tcp/192.168.1.2:7447' is not allowed")
+    env.pop("CAN_CONFIG")
+    assert_usage_error(hil("cansend", "sail0", "--port", "0", "123#00", env=env),
+                       "argument --port: expected a TCP port 1 … 65535, got '0'")
