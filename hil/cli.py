@@ -347,15 +347,22 @@ def _parse_filters(items: Sequence[str]) -> list[Any]:
     filters = []
     for item in items:
         ident, sep, mask = item.partition(":")
-        if not sep:
-            raise ValueError(f"filter {item!r}: expected hex ID:MASK, e.g. 123:7FF")
-        filters.append({"can_id": int(ident, 16), "can_mask": int(mask, 16)})
+        try:
+            if not sep:
+                raise ValueError(item)
+            filters.append({"can_id": int(ident, 16), "can_mask": int(mask, 16)})
+        except ValueError:
+            raise ConfigError(f"--filter {item!r}: expected hex ID:MASK, e.g. 123:7FF") \
+                from None
     return filters
 
 
 def _candump(args: argparse.Namespace) -> int:
     filters = _parse_filters(args.filter) or None
-    out: TextIO = open(args.log, "w") if args.log else sys.stdout  # noqa: SIM115
+    try:
+        out: TextIO = open(args.log, "w") if args.log else sys.stdout  # noqa: SIM115
+    except OSError as exc:
+        raise ConfigError(f"--log {args.log}: cannot write it: {exc.strerror or exc}") from None
     _sigterm_as_interrupt()
     seen = 0
     try:
@@ -628,18 +635,50 @@ def _bridge_args(p: argparse.ArgumentParser) -> None:
                    help="the other bus, e.g. socketcan:vcan0 (any python-can interface)")
 
 
+def _open_far_bus(to: str, interface: str, channel: str) -> can.BusABC:
+    """The ``--to`` bus; a kernel without SocketCAN or a CAN interface that is not there
+    is a :class:`ConfigError` (as ``hil candump`` on a channel the arbiter does not serve),
+    another system error a :class:`HilError`: one line either way, no traceback."""
+    import errno
+    import logging
+
+    # python-can logs the failed bind before raising it: the line below says it once.
+    quiet = logging.NullHandler()
+    logging.getLogger("can").addHandler(quiet)
+    try:
+        return can.Bus(interface=interface, channel=channel)
+    except OSError as exc:
+        if interface == "socketcan" and exc.errno == errno.EAFNOSUPPORT:
+            raise ConfigError(f"--to {to}: SocketCAN is not available on this kernel "
+                              f"({exc.strerror}); it needs the can and can_raw modules, and "
+                              "vcan for a virtual bus") from None
+        if interface == "socketcan" and exc.errno == errno.ENODEV:
+            raise ConfigError(f"--to {to}: no CAN interface {channel!r} on this machine (a "
+                              f"virtual one: ip link add dev {channel} type vcan && ip link "
+                              f"set up {channel})") from None
+        raise HilError(f"--to {to}: cannot open it: {exc.strerror or exc}") from None
+    finally:
+        logging.getLogger("can").removeHandler(quiet)
+
+
 def _bridge(args: argparse.Namespace) -> int:
     from hil.vcan.bridge import run_bridge
 
     interface, sep, other = args.to.partition(":")
     if not sep or not interface or not other:
-        raise ValueError(f"--to {args.to!r}: expected INTERFACE:CHANNEL, e.g. socketcan:vcan0")
+        raise ConfigError(f"--to {args.to!r}: expected INTERFACE:CHANNEL, e.g. socketcan:vcan0")
     if "multicast" in interface:
-        raise ValueError(f"{interface} sends off this machine; the bench never uses it")
+        raise ConfigError(f"--to {args.to!r}: {interface} sends off this machine; the bench "
+                          "never uses it")
+    if interface not in can.VALID_INTERFACES:
+        raise ConfigError(f"--to {args.to!r}: no python-can interface {interface!r}; expected "
+                          f"one of {', '.join(sorted(can.VALID_INTERFACES))}")
+    hil_kwargs = _bus_kwargs(args)  # a bad bench-bus setting is refused before --to opens
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    with _open_bus(args) as hil_bus, can.Bus(interface=interface, channel=other) as far:
+    with _open_far_bus(args.to, interface, other) as far, \
+            can.Bus(interface="hil", channel=args.channel, **hil_kwargs) as hil_bus:
         print(f"bridge: {args.channel} <-> {args.to}", file=sys.stderr, flush=True)
         c = run_bridge(hil_bus, far, stop)
     print(f"bridge: forwarded {c.a_to_b} to {args.to}, {c.b_to_a} to {args.channel}, "

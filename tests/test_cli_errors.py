@@ -87,6 +87,38 @@ def no_bus_settings(tmp_path: Path) -> dict[str, str]:
     return env
 
 
+def test_a_bad_candump_filter_is_a_usage_error() -> None:
+    for bad in ("123", "xyz:7FF"):
+        assert_usage_error(hil("candump", "sail0", "--port", "7447", "--filter", bad),
+                           f"hil candump: error: --filter {bad!r}: expected hex ID:MASK")
+    assert_usage_error(hil("candump", "sail0", "--port", "7447", "-l", "/proc/x/dump.log"),
+                       "--log /proc/x/dump.log: cannot write it: No such file or directory")
+
+
+def test_a_bad_bridge_target_is_a_usage_error() -> None:
+    bridge = ("bridge", "sail0", "--port", "7447")
+    assert_usage_error(hil(*bridge, "--to", "vcan0"),
+                       "--to 'vcan0': expected INTERFACE:CHANNEL, e.g. socketcan:vcan0")
+    last = assert_usage_error(hil(*bridge, "--to", "nosuch:x"),
+                              "--to 'nosuch:x': no python-can interface 'nosuch'")
+    assert "socketcan" in last and "virtual" in last  # what it could have been
+    assert_usage_error(hil(*bridge, "--to", "udp_multicast:x"), "sends off this machine")
+
+
+def test_a_bridge_to_socketcan_that_is_not_there_says_so_in_one_line() -> None:
+    import socket
+
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError:  # as on the machines this is developed on
+        expected = "SocketCAN is not available on this kernel"
+    else:
+        expected = "no CAN interface 'hilnosuch0' on this machine"
+    out = hil("bridge", "sail0", "--port", "7447", "--to", "socketcan:hilnosuch0")
+    last = assert_usage_error(out, "hil bridge: error: --to socketcan:hilnosuch0: ", expected)
+    assert out.stderr.strip() == last, "one line, python-can's own log line left out"
+
+
 def test_cansend_with_no_bus_configured_is_a_usage_error(tmp_path: Path) -> None:
     out = hil("cansend", "sail0", "123#DEADBEEF", env=no_bus_settings(tmp_path))
     assert_usage_error(out, "hil cansend: error: no bus to join: give --endpoint "
