@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import select
 import shlex
@@ -48,7 +49,7 @@ import sys
 import threading
 import time
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -449,7 +450,13 @@ def replay(run_dir: str | Path, sail: str | None, *, fsw_cmd: str | Sequence[str
     last_fsw = max((i for i, f in enumerate(frames) if f.fsw), default=-1)
     frames = frames[:last_fsw + 1]
     out = Path(out_dir) if out_dir is not None else run / "replay" / name
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ReplayError(f"--out {out}: is a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ReplayError(f"cannot create the replay's folder {out}: {exc.strerror or exc} "
+                          "(give another with --out)") from None
     result = ReplayResult(name, fsw_frames_expected=sum(f.fsw for f in frames), out_dir=out)
 
     run_id = new_run_id()
@@ -539,6 +546,34 @@ def _feed(bus: Any, frames: list[RecordedFrame], result: ReplayResult, timeout_s
 # -- command line ---------------------------------------------------------------------------------
 
 
+def hex_can_id(text: str) -> int:
+    """An argparse ``type``: a CAN id in hex (``412``, ``0x412``, up to ``1FFFFFFF``)."""
+    try:
+        ident = int(text, 16)
+    except ValueError:
+        ident = -1
+    if not 0 <= ident <= 0x1FFFFFFF:
+        raise argparse.ArgumentTypeError(f"expected a hex CAN id such as 0x412 (at most "
+                                         f"0x1FFFFFFF), got {text!r}")
+    return ident
+
+
+def seconds_type(zero_ok: bool) -> Callable[[str], float]:
+    """An argparse ``type``: a finite number of seconds, ≥ 0 if ``zero_ok`` else > 0."""
+    bound = "≥ 0" if zero_ok else "> 0"
+
+    def seconds(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and (value >= 0 if zero_ok else value > 0)):
+            raise argparse.ArgumentTypeError(f"expected seconds {bound}, got {text!r}")
+        return value
+
+    return seconds
+
+
 def add_replay_args(p: argparse.ArgumentParser) -> None:
     """The options of ``hil replay``."""
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder `hil run` wrote")
@@ -550,20 +585,23 @@ def add_replay_args(p: argparse.ArgumentParser) -> None:
                         "default: the run's, e.g. 'python my_fsw.py'")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="change the flight software's config (JSON value), e.g. step_deg=1.0")
-    p.add_argument("--until", type=float, metavar="S", dest="until_s",
+    p.add_argument("--until", type=seconds_type(zero_ok=True), metavar="S", dest="until_s",
                    help="replay only the first S simulated seconds")
-    p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
+    p.add_argument("--timeout", type=seconds_type(zero_ok=False), default=DEFAULT_TIMEOUT_S,
+                   metavar="S",
                    help=f"wall seconds to wait for each flight-software frame "
                         f"({DEFAULT_TIMEOUT_S:g})")
-    p.add_argument("--settle", type=float, default=DEFAULT_SETTLE_S, metavar="S",
+    p.add_argument("--settle", type=seconds_type(zero_ok=True), default=DEFAULT_SETTLE_S,
+                   metavar="S",
                    help=f"wall seconds to wait at the end for frames the recording does not have "
                         f"({DEFAULT_SETTLE_S:g})")
     p.add_argument("--fsw-id", dest="fsw_ids", action="append", default=[],
-                   type=lambda s: int(s, 16), metavar="HEXID",
+                   type=hex_can_id, metavar="HEXID",
                    help="an id (hex) the flight software sends that the DBC does not say")
     p.add_argument("--out", type=Path, help="folder for the replay's config and logs "
                                            "(default RUN_DIR/replay/<sail>)")
-    p.add_argument("--json", type=Path, metavar="FILE", help="also write the result as JSON")
+    p.add_argument("--json", type=Path, metavar="FILE",
+                   help="also write the result as JSON (its folder must exist)")
 
 
 def replay_command(args: argparse.Namespace) -> int:
@@ -571,6 +609,8 @@ def replay_command(args: argparse.Namespace) -> int:
     from devices.icd import load_database
 
     try:
+        if args.json is not None:  # before the replay, not after it has been done for nothing
+            _check_json_path(args.json)
         result = replay(args.run_dir, args.sail, fsw_cmd=args.fsw_cmd, sets=args.sets,
                         timeout_s=args.timeout, settle_s=args.settle, out_dir=args.out,
                         until_s=args.until_s, extra_fsw_ids=args.fsw_ids)
@@ -580,8 +620,24 @@ def replay_command(args: argparse.Namespace) -> int:
     db = load_database()
     print(result.report(db))
     if args.json is not None:
-        args.json.write_text(json.dumps(result.as_dict(db), indent=1))
+        try:
+            args.json.write_text(json.dumps(result.as_dict(db), indent=1))
+        except OSError as exc:
+            print(f"hil replay: error: --json {args.json}: cannot write it: "
+                  f"{exc.strerror or exc}", file=sys.stderr)
+            return 2
     return 0 if result.identical else 1
+
+
+def _check_json_path(path: Path) -> None:
+    """A ``--json`` file can be written where it is asked for, else a :class:`ReplayError`."""
+    if path.is_dir():
+        raise ReplayError(f"--json {path}: is a folder; give a file name, e.g. {path / 'x.json'}")
+    folder = path.parent
+    if not folder.is_dir():
+        raise ReplayError(f"--json {path}: there is no folder {folder} to write it in")
+    if not os.access(folder, os.W_OK):
+        raise ReplayError(f"--json {path}: the folder {folder} is not writable")
 
 
 def replay_main(argv: Sequence[str] | None = None) -> int:

@@ -239,3 +239,51 @@ def test_the_feed_stops_at_the_first_mismatch(tmp_path: Path) -> None:
     assert len(bus.sent) == 1  # nothing after the difference
     text = result.report(load_database())
     assert "t = 0.000000 s" in text and "FSW_Heartbeat" in text
+
+
+# -- the command line's refusals ------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("args", "words"), [
+    (["--fsw-id", "zz"], "argument --fsw-id: expected a hex CAN id such as 0x412"),
+    (["--fsw-id", "20000000"], "argument --fsw-id: expected a hex CAN id"),  # > 29 bits
+    (["--until", "-5"], "argument --until: expected seconds ≥ 0, got '-5'"),
+    (["--settle", "-1"], "argument --settle: expected seconds ≥ 0, got '-1'"),
+    (["--timeout", "0"], "argument --timeout: expected seconds > 0, got '0'"),
+    (["--timeout", "nan"], "argument --timeout: expected seconds > 0, got 'nan'"),
+])
+def test_bad_values_are_usage_errors(args: list[str], words: str, tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        replay_main([str(tmp_path), *args])
+    assert exit_.value.code == 2
+    assert words in capsys.readouterr().err
+
+
+def test_hex_ids_are_read_with_or_without_0x(tmp_path: Path) -> None:
+    from hil.replay import hex_can_id
+
+    assert hex_can_id("0x412") == hex_can_id("412") == 0x412
+    assert hex_can_id("1FFFFFFF") == 0x1FFFFFFF
+
+
+def test_a_json_path_that_cannot_be_written_is_refused_before_the_replay(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # tmp_path is no run folder: the --json error coming first shows nothing was started
+    for path, words in [(Path("/nonexistent/x.json"), "there is no folder /nonexistent"),
+                        (tmp_path, "is a folder; give a file name")]:
+        assert replay_main([str(tmp_path), "--json", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert f"hil replay: error: --json {path}: {words}" in err, err
+
+
+@pytest.mark.system
+def test_an_out_that_cannot_be_created_is_refused(
+        run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    assert replay_main([str(run_dir), "--out", str(afile)]) == 2
+    assert f"--out {afile}: is a file, not a folder" in capsys.readouterr().err
+    assert replay_main([str(run_dir), "--out", "/proc/x"]) == 2
+    assert ("cannot create the replay's folder /proc/x: No such file or directory"
+            in capsys.readouterr().err)
