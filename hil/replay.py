@@ -17,8 +17,9 @@ How it goes:
    fresh run id, i.e. the bench's own virtual CAN bus (one arbiter, the ``hil`` python-can
    interface). The flight software is started exactly as ``hil run`` starts it, with the
    run's config for that sail (``config/<sail>-fsw.json``) in which only ``bus`` is
-   changed, so nothing in it needs to know it is replayed. Real time, not lockstep: with
-   no world there are no clock ticks, and the flight software never reads bus time.
+   changed, so nothing in it needs to know it is replayed; it has ``--join-timeout`` wall
+   seconds (60) to start and join the bus. Real time, not lockstep: with no world there
+   are no clock ticks, and the flight software never reads bus time.
 3. Ordered open-loop feed: the recorded device frames go out in order up to the next
    recorded flight-software frame; then the replay waits (``--timeout``, wall seconds) for
    the flight software's next frame and compares it with that recorded one; and so on to
@@ -68,8 +69,9 @@ __all__ = [
     "replay_main",
 ]
 
-START_TIMEOUT_S = 60.0
+START_TIMEOUT_S = 60.0  # for the replay's own bus arbiter to come up
 STOP_GRACE_S = 5.0
+DEFAULT_JOIN_TIMEOUT_S = 60.0  # a first start on 2 cores compiles (numba) for a while
 DEFAULT_TIMEOUT_S = 10.0
 DEFAULT_SETTLE_S = 0.5
 NS = 1_000_000_000
@@ -342,6 +344,27 @@ def _start_arbiter(sail: str, run_id: str, sc: dict[str, Any], log: Path
     return proc, line.split()[1]
 
 
+def _last_line(log: Path) -> str:
+    """The last non-empty line of a log (only its end is read), or "" if there is none."""
+    try:
+        with log.open("rb") as fh:
+            size = fh.seek(0, os.SEEK_END)
+            fh.seek(max(0, size - 8192))
+            tail = fh.read().decode(errors="replace")
+    except OSError:
+        return ""
+    lines = [line.strip() for line in tail.splitlines() if line.strip()]
+    return lines[-1] if lines else ""
+
+
+def _exited(proc: subprocess.Popen[bytes], when: str, log: Path) -> ReplayError:
+    """The error for a flight software that ended ``when``, with the last line it wrote
+    (usually the reason: an unknown config key, a Python exception)."""
+    last = _last_line(log)
+    return ReplayError(f"the flight software exited with code {proc.returncode} {when}; "
+                       + (f"the last line of {log}: {last}" if last else f"{log} is empty"))
+
+
 class _AttachWatch:
     """Watches a bus's event stream for a node other than ours attaching."""
 
@@ -372,12 +395,11 @@ class _AttachWatch:
         with self.cond:
             while not self.nodes:
                 if proc.poll() is not None:
-                    raise ReplayError(f"the flight software exited with code {proc.returncode} "
-                                      f"before it joined the bus; see {log}")
+                    raise _exited(proc, "before it joined the bus", log)
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise ReplayError(f"the flight software did not join the bus within "
-                                      f"{timeout:.0f} s; see {log}")
+                                      f"{timeout:g} s (--join-timeout); see {log}")
                 self.cond.wait(min(left, 0.2))
             return self.nodes[0]
 
@@ -414,7 +436,8 @@ def _parse_set(items: Sequence[str]) -> dict[str, Any]:
 def replay(run_dir: str | Path, sail: str | None, *, fsw_cmd: str | Sequence[str] | None = None,
            sets: Sequence[str] = (), timeout_s: float = DEFAULT_TIMEOUT_S,
            settle_s: float = DEFAULT_SETTLE_S, out_dir: str | Path | None = None,
-           until_s: float | None = None, extra_fsw_ids: Sequence[int] = ()) -> ReplayResult:
+           until_s: float | None = None, extra_fsw_ids: Sequence[int] = (),
+           join_timeout_s: float = DEFAULT_JOIN_TIMEOUT_S) -> ReplayResult:
     """Replay one sail of a run folder against a fresh flight software (module docstring).
 
     :param sail: the sail's name or its index in the scenario; None: the only sail.
@@ -424,6 +447,8 @@ def replay(run_dir: str | Path, sail: str | None, *, fsw_cmd: str | Sequence[str
     :param timeout_s: wall seconds to wait for each flight-software frame.
     :param settle_s: wall seconds to wait, after the last one, for frames not recorded.
     :param until_s: replay only the recording's first ``until_s`` sim seconds.
+    :param join_timeout_s: wall seconds to wait for the flight software to start and join
+        the bus, before the first frame is sent.
     :raises ReplayError: for a bad run folder or when the processes cannot be started.
     """
     import can
@@ -483,7 +508,7 @@ def replay(run_dir: str | Path, sail: str | None, *, fsw_cmd: str | Sequence[str
             except OSError as exc:
                 raise ReplayError(f"cannot start the flight software "
                                   f"{result.fsw_command}: {exc}") from None
-        watch.wait(fsw, START_TIMEOUT_S, fsw_log)
+        watch.wait(fsw, join_timeout_s, fsw_log)
         _feed(bus, frames, result, timeout_s, settle_s, fsw, fsw_log)
     finally:
         if bus is not None:
@@ -529,8 +554,7 @@ def _feed(bus: Any, frames: list[RecordedFrame], result: ReplayResult, timeout_s
         got = _recv_fsw(bus, time.monotonic() + timeout_s)
         if got is None:
             if fsw.poll() is not None:
-                raise ReplayError(f"the flight software exited with code {fsw.returncode} "
-                                  f"during the replay; see {fsw_log}")
+                raise _exited(fsw, "during the replay", fsw_log)
             result.first_difference = Difference("missing", index, f.t_ns, f.msg, None, f.line)
             return
         if not _same(got, f.msg):
@@ -591,6 +615,10 @@ def add_replay_args(p: argparse.ArgumentParser) -> None:
                    metavar="S",
                    help=f"wall seconds to wait for each flight-software frame "
                         f"({DEFAULT_TIMEOUT_S:g})")
+    p.add_argument("--join-timeout", type=seconds_type(zero_ok=False),
+                   default=DEFAULT_JOIN_TIMEOUT_S, metavar="S",
+                   help=f"wall seconds to wait, before the first frame, for the flight software "
+                        f"to start and join the bus ({DEFAULT_JOIN_TIMEOUT_S:g})")
     p.add_argument("--settle", type=seconds_type(zero_ok=True), default=DEFAULT_SETTLE_S,
                    metavar="S",
                    help=f"wall seconds to wait at the end for frames the recording does not have "
@@ -613,7 +641,8 @@ def replay_command(args: argparse.Namespace) -> int:
             _check_json_path(args.json)
         result = replay(args.run_dir, args.sail, fsw_cmd=args.fsw_cmd, sets=args.sets,
                         timeout_s=args.timeout, settle_s=args.settle, out_dir=args.out,
-                        until_s=args.until_s, extra_fsw_ids=args.fsw_ids)
+                        until_s=args.until_s, extra_fsw_ids=args.fsw_ids,
+                        join_timeout_s=args.join_timeout)
     except ReplayError as exc:
         print(f"hil replay: error: {exc}", file=sys.stderr)
         return 2

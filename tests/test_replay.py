@@ -12,6 +12,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -251,6 +252,7 @@ def test_the_feed_stops_at_the_first_mismatch(tmp_path: Path) -> None:
     (["--settle", "-1"], "argument --settle: expected seconds ≥ 0, got '-1'"),
     (["--timeout", "0"], "argument --timeout: expected seconds > 0, got '0'"),
     (["--timeout", "nan"], "argument --timeout: expected seconds > 0, got 'nan'"),
+    (["--join-timeout", "-1"], "argument --join-timeout: expected seconds > 0"),
 ])
 def test_bad_values_are_usage_errors(args: list[str], words: str, tmp_path: Path,
                                      capsys: pytest.CaptureFixture[str]) -> None:
@@ -287,3 +289,28 @@ def test_an_out_that_cannot_be_created_is_refused(
     assert replay_main([str(run_dir), "--out", "/proc/x"]) == 2
     assert ("cannot create the replay's folder /proc/x: No such file or directory"
             in capsys.readouterr().err)
+
+
+@pytest.mark.system
+def test_a_flight_software_that_stops_at_once_is_reported_with_its_last_words(
+        run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert replay_main([str(run_dir), "--set", "step_dg=0.5", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "the flight software exited with code 2 before it joined the bus" in err
+    assert (f"the last line of {tmp_path / 'fsw.log'}: flightsw: unknown config key "
+            "'step_dg'") in err
+
+
+@pytest.mark.system
+def test_the_wait_for_the_flight_software_to_join_is_join_timeout(
+        run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # a program that never joins; --timeout (each frame's wait) does not shorten the join
+    never = f"{sys.executable} -c 'import time; time.sleep(600)'"
+    t0 = time.monotonic()
+    status = replay_main([str(run_dir), "--fsw-cmd", never, "--timeout", "1",
+                          "--join-timeout", "2", "--out", str(tmp_path)])
+    took = time.monotonic() - t0
+    assert status == 2
+    assert ("the flight software did not join the bus within 2 s (--join-timeout)"
+            in capsys.readouterr().err)
+    assert 2.0 <= took < 30.0  # the join wait, not the former fixed 60 s
