@@ -23,6 +23,7 @@ To add a subcommand, write ``_x_args(parser)`` and ``_x(args) -> int`` and appen
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
@@ -611,15 +612,20 @@ def _render(args: argparse.Namespace) -> int:
             print(f"hil render: --pose {item!r}: expected KEY=NUMBER with KEY one of board_deg, "
                   "board_m, pan_a_deg, pan_b_deg", file=sys.stderr)
             return 2
-    make_out_folder(Path(args.out))  # before the world is advanced, which can take long
+    out = Path(args.out)
+    created = not out.exists()
+    make_out_folder(out)  # before the world is advanced, which can take long
     try:
         rendered, common = render(sc, args.sail, args.device, args.at, opts, sys.stderr)
-    except HilError as exc:
+    except (HilError, KeyboardInterrupt) as exc:
+        if created:  # a refused request leaves no empty folder of ours behind
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        if isinstance(exc, KeyboardInterrupt):
+            print("hil render: interrupted, nothing written", file=sys.stderr)
+            return 130
         print(f"hil render: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("hil render: interrupted, nothing written", file=sys.stderr)
-        return 130
     stem = f"{common['sail']}-{args.device}-{common['sim_time_ns'] // 1_000_000_000}s"
     for path in write(Path(args.out), stem, rendered, common):
         print(path)

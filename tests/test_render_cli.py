@@ -51,6 +51,9 @@ def test_bad_requests_exit_2_with_a_message(args: list[str], words: str, tmp_pat
     assert main(["render", DEMO, *args, "--at", "1", "--out", str(tmp_path)]) == 2
     assert words in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # nothing written
+    # an --out it had to make is not left behind, empty, by a refused request
+    assert main(["render", DEMO, *args, "--at", "1", "--out", str(tmp_path / "new")]) == 2
+    assert not (tmp_path / "new").exists()
 
 
 OPTICAL = str(ROOT / "scenarios" / "optical-link.toml")
