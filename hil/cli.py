@@ -293,18 +293,30 @@ def load_faults(path: str) -> tuple[tuple[str, Any], ...]:
     from hil.vcan.wire_model import FaultRule
 
     rules = []
-    with open(path) as fh:
-        tables = json.load(fh)
-    for f in tables:
-        end = f.get("end_s")
-        rules.append((f["bus"], FaultRule(
-            kind=f["kind"], ids=frozenset(f["ids"]) if f.get("ids") else None,
-            node=f.get("node"), probability=float(f.get("probability", 1.0)),
-            start_ns=round(float(f.get("start_s", 0.0)) * 1e9),
-            end_ns=None if end is None else round(float(end) * 1e9),
-            delay_ns=round(float(f.get("delay_ms", 0.0)) * 1e6),
-            babble_id=int(f.get("babble_id", 0)),
-        )))
+    try:
+        with open(path) as fh:
+            tables = json.load(fh)
+    except OSError as exc:
+        raise ConfigError(f"--faults {path}: cannot read it ({exc.strerror or exc})") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"--faults {path}: not valid JSON ({exc})") from None
+    if not isinstance(tables, list):
+        raise ConfigError(f"--faults {path}: expected a JSON list of fault tables")
+    for i, f in enumerate(tables):
+        try:
+            end = f.get("end_s")
+            rules.append((f["bus"], FaultRule(
+                kind=f["kind"], ids=frozenset(f["ids"]) if f.get("ids") else None,
+                node=f.get("node"), probability=float(f.get("probability", 1.0)),
+                start_ns=round(float(f.get("start_s", 0.0)) * 1e9),
+                end_ns=None if end is None else round(float(end) * 1e9),
+                delay_ns=round(float(f.get("delay_ms", 0.0)) * 1e6),
+                babble_id=int(f.get("babble_id", 0)),
+            )))
+        except KeyError as exc:
+            raise ConfigError(f"--faults {path}: table {i} lacks {exc}") from None
+        except (AttributeError, TypeError, ValueError) as exc:
+            raise ConfigError(f"--faults {path}: table {i}: {exc}") from None
     return tuple(rules)
 
 

@@ -143,3 +143,14 @@ def test_an_endpoint_off_loopback_is_refused_before_anything_connects(tmp_path: 
     env.pop("CAN_CONFIG")
     assert_usage_error(hil("cansend", "sail0", "--port", "0", "123#00", env=env),
                        "argument --port: expected a TCP port 1 … 65535, got '0'")
+
+
+def test_a_bad_faults_file_for_canbus_is_named(tmp_path: Path) -> None:
+    assert_usage_error(hil("canbus", "sail0", "--faults", str(tmp_path / "none.json")),
+                       "--faults", "none.json: cannot read it")
+    (tmp_path / "bad.json").write_text("{")
+    assert_usage_error(hil("canbus", "sail0", "--faults", str(tmp_path / "bad.json")),
+                       "bad.json: not valid JSON")
+    (tmp_path / "nobus.json").write_text('[{"kind": "drop"}]')
+    assert_usage_error(hil("canbus", "sail0", "--faults", str(tmp_path / "nobus.json")),
+                       "nobus.json: table 0 lacks 'bus'")
