@@ -293,7 +293,7 @@ def _advance(world: World, steps: int, progress: IO[str] | None) -> None:
         if tenth > shown and progress is not None and steps > PROGRESS_CHUNK_STEPS:
             shown = tenth
             print(f"hil render: advancing the world: {world.t_ns / NS_PER_S:.0f} of "
-                  f"{steps * world.sim.dt_ns / NS_PER_S:.0f} sim s ({10 * tenth}%)",
+                  f"{steps * world.sim.dt_ns / NS_PER_S:.0f} sim s ({100 * done / steps:.0f} %)",
                   file=progress, flush=True)
 
 

@@ -114,7 +114,9 @@ def test_a_long_advance_shows_progress_and_lands_where_one_step_call_does(
     assert main(["render", DEMO, "--sail", "0", "--device", "sunsensor", "--at", "5000",
                  "--out", str(tmp_path)]) == 0
     lines = [ln for ln in capsys.readouterr().err.splitlines() if "advancing" in ln]
-    assert len(lines) == 8 and lines[-1].endswith("5000 of 5000 sim s (100%)")
+    assert len(lines) == 8 and lines[-1].endswith("5000 of 5000 sim s (100 %)")
+    # the share done, not rounded down to a tenth: 700 of 5000 steps is 14 %
+    assert lines[0].endswith("700 of 5000 sim s (14 %)"), lines[0]
     meta = json.loads((tmp_path / "slow-sunsensor-5000s.json").read_text())
     # Chunked stepping is the same arithmetic: the same state and image, to the bit.
     assert meta["pos_m"] == [float(v) for v in common["pos_m"]]
