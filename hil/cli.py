@@ -511,12 +511,15 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     make_out_folder(out)
     status = run.execute()
+    # From here the run is over: a reader that went away (2>&1 | head) must not cost it its
+    # report, nor turn its status into the broken pipe's.
+    err: Any = _Tolerant(sys.stderr)
     s: dict[str, Any] = run.summary
     print(f"hil run: {s['outcome']} — {s['sim_seconds']:.1f} sim s in {s['wall_seconds']:.2f} "
           f"wall s ({s['realtime_factor']:.1f}× real time), {s['missed_deadlines']} missed "
-          f"deadlines; run folder {out}", file=sys.stderr)
+          f"deadlines; run folder {out}", file=err)
     if s["failure"]:
-        print(f"hil run: {s['failure']}", file=sys.stderr)
+        print(f"hil run: {s['failure']}", file=err)
     for sail, e in s["estimate_errors"].items():
         th, dist = e["theta_deg"], e["sun_distance_au"]
         fin = s["final"].get(sail, {})
@@ -533,22 +536,57 @@ def _run(args: argparse.Namespace) -> int:
             own = "no valid FSW_Estimates on its bus to check against the truth"
         theta = (f"θ {fin['theta_deg']:+.2f}°" if "theta_deg" in fin
                  else "no telemetry of it")
-        print(f"  {sail}: {theta}{where}; {own}", file=sys.stderr)
+        print(f"  {sail}: {theta}{where}; {own}", file=err)
     if not args.no_report and sc.data["outputs"].get("report", True) \
             and not run.summary.get("frames"):
-        print("hil run: no report: the run ended before its first frame", file=sys.stderr)
+        print("hil run: no report: the run ended before its first frame", file=err)
     elif not args.no_report and sc.data["outputs"].get("report", True):
         # A failed run's report is the most useful one; a report error never changes the
         # run's status.
         from hil.report import build_report
 
         try:
-            page = build_report(out)
+            page = build_report(out, progress=err)
         except Exception as exc:
-            print(f"hil run: warning: no report: {exc}", file=sys.stderr)
+            print(f"hil run: warning: no report: {exc}", file=err)
         else:
-            print(f"hil run: report {page}", file=sys.stderr)
+            print(f"hil run: report {page}", file=err)
     return status
+
+
+class _Tolerant:
+    """A text stream that stops writing, silently, once its reader has gone (a broken
+    pipe, a closed file): what is said after a run must not stop the rest of its work."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self._stream: TextIO | None = stream
+
+    def write(self, text: str) -> int:
+        if self._stream is not None:
+            try:
+                self._stream.write(text)
+            except (OSError, ValueError):
+                self._gone()
+        return len(text)
+
+    def flush(self) -> None:
+        if self._stream is not None:
+            try:
+                self._stream.flush()
+            except (OSError, ValueError):
+                self._gone()
+
+    def isatty(self) -> bool:
+        return self._stream is not None and self._stream.isatty()
+
+    def _gone(self) -> None:
+        # the interpreter flushes the stream once more on its way out: let that go nowhere
+        import os
+
+        if self._stream is not None:
+            with contextlib.suppress(OSError, ValueError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+        self._stream = None
 
 
 # -- campaign -------------------------------------------------------------------------------

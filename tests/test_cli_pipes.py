@@ -43,3 +43,22 @@ def test_the_soak_table_into_a_closed_pipe(tmp_path: Path) -> None:
     (d / "telemetry.csv").write_text("sim_time_ns,body\n0,sail0\n1000000000,sail0\n")
     done = _run_into_a_closed_pipe([sys.executable, "-m", "hil.soak", str(d)])
     assert done.returncode == 1 and done.stderr == b"", done.stderr.decode()
+
+
+@pytest.mark.system
+def test_a_run_whose_reader_went_away_still_writes_its_report(tmp_path: Path) -> None:
+    # `hil run … 2>&1 | head -3`: the run is over when the pipe breaks; its report and its
+    # status are its own, not the broken pipe's (before: status 1, the report cut short)
+    out = tmp_path / "run"
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        done = subprocess.run([sys.executable, "-m", "hil", "run",
+                               str(ROOT / "scenarios" / "single-sail.toml"),
+                               "--set", "run.duration_s=10", "--out", str(out)],
+                              stdout=w, stderr=w, cwd=ROOT, timeout=300, check=False,
+                              stdin=subprocess.DEVNULL)
+    finally:
+        os.close(w)
+    assert done.returncode == 0
+    assert (out / "report.html").stat().st_size > 0 and (out / "report" / "orbits.png").exists()
