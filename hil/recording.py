@@ -323,14 +323,16 @@ def _stamp(t_ns: int) -> dict[str, int]:
 class _McapFile:
     """An mcap Writer with lazily registered schemas and channels (one thread uses it)."""
 
-    def __init__(self, path: Path, chunk_size: int) -> None:
+    def __init__(self, path: Path, chunk_size: int, *, name: Path | None = None) -> None:
+        """``name``: the file to name in errors when ``path`` is a temporary one."""
         from mcap.writer import CompressionType, Writer
 
         self.path = path
         try:
             self._f: IO[bytes] = path.open("wb")
         except OSError as exc:
-            raise RecordingError(f"cannot write the recording {path}: {exc}") from None
+            raise RecordingError(f"cannot write the recording {name or path}: "
+                                 f"{exc.strerror or exc}") from None
         self.writer = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.writer.start(profile=PROFILE, library="ants-hil hil.recording")
         self._schemas: dict[str, int] = {}
@@ -971,40 +973,110 @@ def parse_candump_line(line: str) -> tuple[int, str, Any] | None:
     return t_ns, channel, msg
 
 
-def _truth_from_csv(path: Path) -> Iterator[tuple[int, dict[str, Any]]]:
+_TRUTH_FLOATS = ("x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "n_s", "n_t", "n_h",
+                 "theta_deg", "cone_deg", "drag_m_s2", "lift_m_s2", "sun_alpha_deg",
+                 "sun_beta_deg", "irradiance_w_m2")
+_TRUTH_INTS = ("sim_time_ns", "turning", "sun_visible")
+
+
+def _truth_from_csv(path: Path, notes: list[str] | None = None
+                    ) -> Iterator[tuple[int, dict[str, Any]]]:
     """telemetry.csv rows grouped by frame, in the live ``/truth`` messages' shape (less
-    ``missed_deadlines``, which the CSV does not hold)."""
+    ``missed_deadlines``, which the CSV does not hold).
+
+    A short last line (a run stopped mid-write) is left out, with a note in ``notes``.
+
+    :raises RecordingError: naming the file, the line and the column of a field that is not
+        a number (the words of ``hil report``), a missing column, a line of the wrong length.
+    """
     with path.open(newline="") as f:
-        rows = csv.DictReader(f)
+        rows = csv.reader(f)
+        header = next(rows, None)
+        if header is None:
+            raise RecordingError(f"{path}: empty (not even a header line)")
+        missing = [c for c in ("body", *_TRUTH_INTS, *_TRUTH_FLOATS) if c not in header]
+        if missing:
+            raise RecordingError(f"{path}: header lacks column(s) {', '.join(missing)}; got "
+                                 f"{','.join(header)[:200]}")
+        col = {c: header.index(c) for c in header}
         t_cur: int | None = None
         bodies: list[dict[str, Any]] = []
-        for r in rows:
-            t = int(r["sim_time_ns"])
+        row = next(rows, None)
+        while row is not None:
+            n = rows.line_num
+            nxt = next(rows, None)
+            if len(row) != len(header):
+                if nxt is None and len(row) < len(header):
+                    if notes is not None:
+                        notes.append(f"{path.name}: the last line ({n}) is incomplete and "
+                                     "was ignored")
+                    break
+                raise RecordingError(f"{path}: line {n} has {len(row)} fields, the header "
+                                     f"{len(header)}")
+            vals: dict[str, Any] = {}
+            for c in _TRUTH_FLOATS:
+                try:
+                    vals[c] = float(row[col[c]])
+                except ValueError:
+                    raise RecordingError(f"{path}: line {n}, column {c}: {row[col[c]]!r} is "
+                                         "not a number") from None
+            for c in _TRUTH_INTS:
+                try:
+                    vals[c] = int(row[col[c]])
+                except ValueError:
+                    raise RecordingError(f"{path}: line {n}, column {c}: {row[col[c]]!r} is "
+                                         "not a whole number") from None
+            t = vals["sim_time_ns"]
             if t_cur is not None and t != t_cur:
                 yield t_cur, {"sim_time_ns": t_cur, "bodies": bodies}
                 bodies = []
             t_cur = t
-
-            def fl(k: str, row: dict[str, str] = r) -> float:
-                return float(row[k])
-
             bodies.append({
-                "name": r["body"], "pos_m": [fl("x_m"), fl("y_m"), fl("z_m")],
-                "vel_m_s": [fl("vx_m_s"), fl("vy_m_s"), fl("vz_m_s")],
-                "normal_local": [fl("n_s"), fl("n_t"), fl("n_h")],
-                "theta_deg": fl("theta_deg"), "cone_deg": fl("cone_deg"),
-                "drag_m_s2": fl("drag_m_s2"), "lift_m_s2": fl("lift_m_s2"),
-                "turning": int(r["turning"]), "sun_visible": bool(int(r["sun_visible"])),
-                "sun_alpha_deg": fl("sun_alpha_deg"), "sun_beta_deg": fl("sun_beta_deg"),
-                "irradiance_w_m2": fl("irradiance_w_m2"),
+                "name": row[col["body"]],
+                "pos_m": [vals["x_m"], vals["y_m"], vals["z_m"]],
+                "vel_m_s": [vals["vx_m_s"], vals["vy_m_s"], vals["vz_m_s"]],
+                "normal_local": [vals["n_s"], vals["n_t"], vals["n_h"]],
+                "theta_deg": vals["theta_deg"], "cone_deg": vals["cone_deg"],
+                "drag_m_s2": vals["drag_m_s2"], "lift_m_s2": vals["lift_m_s2"],
+                "turning": vals["turning"], "sun_visible": bool(vals["sun_visible"]),
+                "sun_alpha_deg": vals["sun_alpha_deg"], "sun_beta_deg": vals["sun_beta_deg"],
+                "irradiance_w_m2": vals["irradiance_w_m2"],
             })
+            row = nxt
         if t_cur is not None:
             yield t_cur, {"sim_time_ns": t_cur, "bodies": bodies}
 
 
+def _events_from_jsonl(path: Path, notes: list[str] | None = None
+                       ) -> Iterator[dict[str, Any]]:
+    """The event objects of ``events.jsonl``, in order; a half-written last line (a run
+    stopped mid-write) is left out, with a note in ``notes``.
+
+    :raises RecordingError: naming the file and the line that is not a JSON event object.
+    """
+    text = path.read_text()
+    lines = text.splitlines()
+    for n, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            ev = json.loads(line)
+        except json.JSONDecodeError as exc:
+            if n == len(lines) and not text.endswith("\n"):
+                if notes is not None:
+                    notes.append(f"{path.name}: the last line ({n}) is incomplete and was "
+                                 "ignored")
+                continue
+            raise RecordingError(f"{path}: line {n} is not JSON ({exc.msg})") from None
+        if not isinstance(ev, dict):
+            raise RecordingError(f"{path}: line {n} is not a JSON object")
+        yield ev
+
+
 def mcap_from_run(run_dir: str | Path, out: str | Path | None = None, *,
                   dbc: str | Path | None = None,
-                  progress: Callable[[str], None] | None = None) -> Path:
+                  progress: Callable[[str], None] | None = None,
+                  notes: list[str] | None = None) -> Path:
     """Convert an existing run folder into an MCAP file; return its path.
 
     Reads ``can/<bus>.log`` (every frame: topic ``/can/<bus>``, the sender from the DBC),
@@ -1013,72 +1085,88 @@ def mcap_from_run(run_dir: str | Path, out: str | Path | None = None, *,
     ``summary.json`` and ``config/*.json``. Log times are the files' sim times (a frame's
     candump timestamp, exact to its microsecond digits).
 
-    :param out: the file to write (default ``<run_dir>/offline.mcap``).
-    :raises RecordingError: when ``run_dir`` is not a run folder or a file in it is broken.
-    """
-    from envsim.messages import Truth
+    The file is written under a temporary name beside ``out`` and renamed to it at the end:
+    a conversion that fails leaves no partial file (and an older ``out`` untouched).
 
+    :param out: the file to write (default ``<run_dir>/offline.mcap``).
+    :param notes: if given, what was left out (a half-written last line) is appended to it.
+    :raises RecordingError: when ``run_dir`` is not a run folder or a file in it is broken
+        (the message names the file, the line and, in ``telemetry.csv``, the column).
+    """
     d = Path(run_dir)
     if not (d / "scenario.toml").is_file():
         raise RecordingError(f"{d} is not a run folder (no scenario.toml); give the folder "
                              "`hil run` wrote")
     path = Path(out) if out is not None else d / OFFLINE_FILE
-    f = _McapFile(path, DEFAULT_CHUNK_SIZE)
-    dec = _Decoder(f, images=False, run_id=None, dbc=dbc)
+    tmp = path.with_name(f".{path.name}.part")
+    f = _McapFile(tmp, DEFAULT_CHUNK_SIZE, name=path)
     try:
-        for log in sorted((d / "can").glob("*.log")):
-            if progress:
-                progress(f"can/{log.name}")
-            with log.open() as fh:
-                for lineno, line in enumerate(fh, 1):
-                    try:
-                        parsed = parse_candump_line(line)
-                    except RecordingError as exc:
-                        raise RecordingError(f"{log}:{lineno}: {exc}") from None
-                    if parsed is None:
-                        continue
-                    t_ns, _, msg = parsed
-                    sender = None if msg.is_error_frame else dec.dbc_sender(
-                        msg.arbitration_id, msg.is_extended_id)
-                    dec.can_frame(log.stem, t_ns=t_ns, t_end_ns=None, seq=None,
-                                  ident=msg.arbitration_id, extended=msg.is_extended_id,
-                                  fd=msg.is_fd, remote=msg.is_remote_frame,
-                                  error=msg.is_error_frame, brs=msg.bitrate_switch,
-                                  esi=msg.error_state_indicator, dlc=msg.dlc,
-                                  data=bytes(msg.data), sender=sender, pub_ns=0)
-        end_ns = 0
-        tele = d / "telemetry.csv"
-        if tele.is_file():
-            schema = _dataclass_schema(Truth)
-            for t_ns, obj in _truth_from_csv(tele):
-                f.json("/truth", "ants.Truth", schema, t_ns, _finite(obj), 0)
-                end_ns = max(end_ns, t_ns)
-        events = d / "events.jsonl"
-        if events.is_file():
-            started = False
-            for line in events.read_text().splitlines():
-                if not line.strip():
-                    continue
-                ev = json.loads(line)
-                started = started or ev.get("event") == "run_start"
-                t = ev.get("sim_time_ns")
-                t_ns = t if isinstance(t, int) else (end_ns if started else 0)
-                f.json("/events", "ants.RunEvent", _RUN_EVENT_SCHEMA, t_ns, _finite(ev),
-                       round(float(ev.get("wall_time", 0.0)) * 1e9))
-        for name, media in (("scenario.toml", "application/toml"),
-                            ("summary.json", "application/json")):
-            p = d / name
-            if p.is_file():
-                f.writer.add_attachment(create_time=0, log_time=0, name=name,
-                                        media_type=media, data=p.read_bytes())
-        for p in sorted((d / "config").glob("*.json")):
-            f.writer.add_attachment(create_time=0, log_time=0, name=f"config/{p.name}",
-                                    media_type="application/json", data=p.read_bytes())
-        f.writer.add_metadata("run", {"source": str(d.resolve()), "converted_by":
-                                      "hil.recording.mcap_from_run"})
-    finally:
-        f.close()
+        try:
+            _convert_run(d, f, dbc, progress, notes)
+        finally:
+            f.close()
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
+
+
+def _convert_run(d: Path, f: _McapFile, dbc: str | Path | None,
+                 progress: Callable[[str], None] | None, notes: list[str] | None) -> None:
+    """The body of :func:`mcap_from_run`: every file of run folder ``d`` into ``f``."""
+    from envsim.messages import Truth
+
+    dec = _Decoder(f, images=False, run_id=None, dbc=dbc)
+    for log in sorted((d / "can").glob("*.log")):
+        if progress:
+            progress(f"can/{log.name}")
+        with log.open() as fh:
+            for lineno, line in enumerate(fh, 1):
+                try:
+                    parsed = parse_candump_line(line)
+                except RecordingError as exc:
+                    raise RecordingError(f"{log}:{lineno}: {exc}") from None
+                if parsed is None:
+                    continue
+                t_ns, _, msg = parsed
+                sender = None if msg.is_error_frame else dec.dbc_sender(
+                    msg.arbitration_id, msg.is_extended_id)
+                dec.can_frame(log.stem, t_ns=t_ns, t_end_ns=None, seq=None,
+                              ident=msg.arbitration_id, extended=msg.is_extended_id,
+                              fd=msg.is_fd, remote=msg.is_remote_frame,
+                              error=msg.is_error_frame, brs=msg.bitrate_switch,
+                              esi=msg.error_state_indicator, dlc=msg.dlc,
+                              data=bytes(msg.data), sender=sender, pub_ns=0)
+    end_ns = 0
+    tele = d / "telemetry.csv"
+    if tele.is_file():
+        schema = _dataclass_schema(Truth)
+        for t_ns, obj in _truth_from_csv(tele, notes):
+            f.json("/truth", "ants.Truth", schema, t_ns, _finite(obj), 0)
+            end_ns = max(end_ns, t_ns)
+    events = d / "events.jsonl"
+    if events.is_file():
+        started = False
+        for ev in _events_from_jsonl(events, notes):
+            started = started or ev.get("event") == "run_start"
+            t = ev.get("sim_time_ns")
+            t_ns = t if isinstance(t, int) else (end_ns if started else 0)
+            wall = ev.get("wall_time")
+            pub_ns = round(wall * 1e9) if isinstance(wall, int | float) and math.isfinite(
+                wall) else 0
+            f.json("/events", "ants.RunEvent", _RUN_EVENT_SCHEMA, t_ns, _finite(ev), pub_ns)
+    for name, media in (("scenario.toml", "application/toml"),
+                        ("summary.json", "application/json")):
+        p = d / name
+        if p.is_file():
+            f.writer.add_attachment(create_time=0, log_time=0, name=name,
+                                    media_type=media, data=p.read_bytes())
+    for p in sorted((d / "config").glob("*.json")):
+        f.writer.add_attachment(create_time=0, log_time=0, name=f"config/{p.name}",
+                                media_type="application/json", data=p.read_bytes())
+    f.writer.add_metadata("run", {"source": str(d.resolve()), "converted_by":
+                                  "hil.recording.mcap_from_run"})
 
 
 # -- command line ------------------------------------------------------------------------------
@@ -1091,12 +1179,16 @@ def add_mcap_args(p: Any) -> None:
 
 
 def mcap_command(args: Any) -> int:
-    """Convert a run folder to MCAP and print its messages per topic; 0, or 2 on error."""
+    """Convert a run folder to MCAP and print its messages per topic; 0, or 2 when the
+    folder or a file in it is broken (one line naming the file, and where in it)."""
+    notes: list[str] = []
     try:
-        path = mcap_from_run(args.run_dir, args.out)
+        path = mcap_from_run(args.run_dir, args.out, notes=notes)
     except RecordingError as exc:
         print(f"hil mcap: error: {exc}", file=sys.stderr)
         return 2
+    for note in notes:
+        print(f"hil mcap: {note}", file=sys.stderr)
     for topic, n in sorted(read_counts(path).items()):
         print(f"{n:9d}  {topic}")
     print(f"wrote {path}")

@@ -12,6 +12,7 @@ import base64
 import json
 import os
 import signal
+import subprocess
 import sys
 import threading
 from collections.abc import Callable
@@ -240,6 +241,85 @@ def test_candump_lines_parse_exactly() -> None:
 def test_offline_conversion_refuses_a_folder_that_is_no_run(tmp_path: Path) -> None:
     with pytest.raises(RecordingError, match="not a run folder"):
         mcap_from_run(tmp_path)
+
+
+def _run_folder(d: Path, bad: tuple[int, str, str] | None = None, tail: str = "") -> Path:
+    """A run folder of 5 frames of one sail's telemetry (the launcher's columns), field
+    ``column`` of data row ``k`` (line k + 2) replaced by ``value`` for ``bad=(k, column,
+    value)``, ``tail`` appended to the file as it is."""
+    import csv
+    import io
+
+    from hil.launcher import Recorder
+
+    d.mkdir()
+    (d / "scenario.toml").write_text("[run]\n")
+    header = Recorder.TELEMETRY_FIELDS
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for k in range(5):
+        row = [str(k * 1_000_000_000), "sail0", *["0.5"] * 13, "0", "1", *["1.0"] * 3]
+        if bad is not None and bad[0] == k:
+            row[header.index(bad[1])] = bad[2]
+        w.writerow(row)
+    (d / "telemetry.csv").write_text(buf.getvalue() + tail)
+    (d / "events.jsonl").write_text('{"event": "run_start", "wall_time": 1.0}\n')
+    return d
+
+
+def _mcap_cli(args: list[str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=120, check=False)
+
+
+@pytest.mark.parametrize("module", ["hil.recording", "hil mcap"])
+def test_a_bad_number_in_telemetry_is_named_by_line_and_column_and_nothing_is_written(
+        tmp_path: Path, module: str) -> None:
+    run = _run_folder(tmp_path / "run", bad=(4, "x_m", "abc"))
+    done = _mcap_cli([*module.split(), str(run)])
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr
+    assert done.stderr.strip().splitlines() == [
+        f"hil mcap: error: {run / 'telemetry.csv'}: line 6, column x_m: 'abc' is not a "
+        "number"]
+    assert sorted(p.name for p in run.iterdir()) == ["events.jsonl", "scenario.toml",
+                                                     "telemetry.csv"]  # no partial file
+
+
+def test_a_failed_conversion_leaves_an_earlier_file_as_it_was(tmp_path: Path) -> None:
+    run = _run_folder(tmp_path / "run", bad=(0, "turning", "1.5"))
+    earlier = run / "offline.mcap"
+    earlier.write_bytes(b"earlier")
+    with pytest.raises(RecordingError, match=r"line 2, column turning: '1.5' is not a whole"):
+        mcap_from_run(run)
+    assert earlier.read_bytes() == b"earlier"
+    assert sorted(p.name for p in run.iterdir()) == ["events.jsonl", "offline.mcap",
+                                                     "scenario.toml", "telemetry.csv"]
+
+
+def test_a_bad_events_line_is_named_by_file_and_line(tmp_path: Path) -> None:
+    run = _run_folder(tmp_path / "run")
+    with (run / "events.jsonl").open("a") as f:
+        f.write("{not json\n{\"event\": \"run_end\"}\n")
+    with pytest.raises(RecordingError, match=r"events.jsonl: line 2 is not JSON"):
+        mcap_from_run(run)
+    assert not (run / "offline.mcap").exists()
+
+
+def test_the_half_written_last_lines_of_a_stopped_run_are_left_out_with_a_note(
+        tmp_path: Path) -> None:
+    run = _run_folder(tmp_path / "run", tail="5000000000,sail0,0.5,0.")
+    with (run / "events.jsonl").open("a") as f:
+        f.write('{"event": "proc')
+    notes: list[str] = []
+    path = mcap_from_run(run, notes=notes)
+    assert read_counts(path) == {"/truth": 5, "/events": 1}
+    assert notes == ["telemetry.csv: the last line (7) is incomplete and was ignored",
+                     "events.jsonl: the last line (2) is incomplete and was ignored"]
+    truth = [m for _, _, m in iter_messages(path, ["/truth"])]
+    assert truth[4]["bodies"][0]["pos_m"] == [0.5, 0.5, 0.5]
+    assert truth[4]["bodies"][0]["turning"] == 0 and truth[4]["bodies"][0]["sun_visible"]
 
 
 # -- system: a real run -------------------------------------------------------------------------
