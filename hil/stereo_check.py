@@ -27,6 +27,7 @@ import argparse
 import functools
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -274,20 +275,65 @@ def _table_text(rows: Sequence[RangeErrorRow], fitted: float, png: str | None,
     return "\n".join(lines)
 
 
+def _int_at_least(lo: int, why: str = ""):  # type: ignore[no-untyped-def]
+    """An argparse ``type``: an integer ≥ ``lo``, else a usage error (status 2)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"expected an integer ≥ {lo}{why}, got {text}")
+        return value
+
+    return parse
+
+
+def _png_path(p: argparse.ArgumentParser, png: str) -> None:
+    """Make ``png``'s folder (as ``hil render --out`` does), or refuse the path up front
+    (status 2) rather than after the minutes of rendering."""
+    from pathlib import Path
+
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    path = Path(png)
+    suffix = path.suffix.lower().lstrip(".")
+    kinds = FigureCanvasBase.get_supported_filetypes()
+    if suffix and suffix not in kinds:
+        p.error(f"--png {png}: matplotlib cannot write .{suffix} files; give a .png path")
+    if path.is_dir():
+        p.error(f"--png {png}: a folder; give the path of the image file to write")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        why = ("a file is in the way" if isinstance(exc, FileExistsError | NotADirectoryError)
+               else exc.strerror or str(exc))
+        p.error(f"--png {png}: cannot create its folder {path.parent} ({why})")
+    if not os.access(path.parent, os.W_OK):
+        p.error(f"--png {png}: its folder {path.parent} is not writable")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m hil.stereo_check``."""
+    from envsim.cli import within
+
     p = argparse.ArgumentParser(prog="python -m hil.stereo_check", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=["range-error", "converge", "bench"])
     p.add_argument("--json", action="store_true")
-    p.add_argument("--png", default=None, help="range-error: write the plot here")
-    p.add_argument("--pairs", type=int, default=40, help="range-error: pairs per distance")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--phase", type=float, default=90.0,
-                   help="range-error: phase angle of the ball (degrees; 90 = sun on the "
-                        "sail normal)")
+    p.add_argument("--png", default=None,
+                   help="range-error: write the plot here (its folder is made if need be)")
+    p.add_argument("--pairs", type=_int_at_least(2, " (a scatter needs two pairs)"),
+                   default=40, help="range-error: pairs per distance (≥ 2; 40)")
+    p.add_argument("--seed", type=_int_at_least(0), default=1,
+                   help="random seed of the noise (≥ 0; 1)")
+    p.add_argument("--phase", type=within(0.0, 180.0, "°"), default=90.0,
+                   help="range-error: phase angle of the ball (0 … 180 degrees; 90 = sun "
+                        "on the sail normal)")
     args = p.parse_args(argv)
     if args.what == "range-error":
+        if args.png:
+            _png_path(p, args.png)
         rows = range_error_table(pairs=args.pairs, seed=args.seed, phase_deg=args.phase)
         fitted = fit_disparity_sigma(rows)
         how = _plot(rows, fitted, args.png, 1663.0, 1.0) if args.png else None

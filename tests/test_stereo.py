@@ -4,7 +4,10 @@ hand, frames decoded by the flight software's own ICD code)."""
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -49,6 +52,7 @@ from hil.stereo_check import (
     range_error_table,
 )
 
+ROOT = Path(__file__).resolve().parent.parent
 DS = StereoDatasheet()
 F = STEREO_CAMERA.focal_px
 CX, CY = STEREO_CAMERA.cx_px, STEREO_CAMERA.cy_px
@@ -671,4 +675,41 @@ def test_range_error_follows_the_stereo_law(tmp_path: Path) -> None:
     assert 0.001 < fitted < 0.05
     png = tmp_path / "range.png"
     assert _plot(rows, fitted, str(png), F, 1.0) == "matplotlib"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _stereo_check(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "hil.stereo_check", *args],
+                          capture_output=True, text=True, cwd=ROOT, timeout=300, check=False)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--pairs", "0"], "argument --pairs: expected an integer ≥ 2 (a scatter needs two "
+                       "pairs), got 0"),
+    (["--pairs", "1"], "argument --pairs: expected an integer ≥ 2"),
+    (["--pairs", "many"], "argument --pairs: expected an integer, got 'many'"),
+    (["--seed", "-1"], "argument --seed: expected an integer ≥ 0, got -1"),
+    (["--phase", "200"], "argument --phase: expected 0 … 180°, got 200"),
+    (["--phase", "nan"], "argument --phase: expected 0 … 180°, got nan"),
+    (["--png", "{tmp}/plot.xyz"], "--png {tmp}/plot.xyz: matplotlib cannot write .xyz files"),
+    (["--png", "{tmp}"], "--png {tmp}: a folder; give the path of the image file"),
+    (["--png", "{tmp}/a-file/x.png"], "--png {tmp}/a-file/x.png: cannot create its folder "
+                                      "{tmp}/a-file (a file is in the way)"),
+], ids=["pairs 0", "pairs 1", "pairs word", "seed", "phase 200", "phase nan", "png suffix",
+        "png folder", "png under a file"])
+def test_range_error_refuses_a_bad_option_before_it_renders(
+        tmp_path: Path, args: list[str], message: str) -> None:
+    (tmp_path / "a-file").write_text("")
+    done = _stereo_check("range-error", *(a.format(tmp=tmp_path) for a in args))
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr and done.stdout == ""
+    assert done.stderr.splitlines()[-1].startswith(
+        f"python -m hil.stereo_check: error: {message.format(tmp=tmp_path)}")
+
+
+def test_range_error_makes_the_folder_of_its_png(tmp_path: Path) -> None:
+    png = tmp_path / "not" / "yet" / "range.png"
+    done = _stereo_check("range-error", "--pairs", "2", "--png", str(png), "--json")
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["png"] == str(png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
