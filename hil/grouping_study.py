@@ -124,17 +124,32 @@ class StudyConfig:
     agent: dict[str, Any] = field(default_factory=dict)  # other AgentConfig fields
 
     def __post_init__(self) -> None:
+        # The messages name the command line's options (python -m hil.grouping_study).
         if self.sails < 2:
             raise ConfigError(f"--sails {self.sails}: expected at least 2")
-        if not self.hours > 0.0:
+        if not 0.0 < self.hours < math.inf:
             raise ConfigError(f"--hours {self.hours}: expected a positive duration")
-        if self.spread_m < self.min_separation_m:
-            raise ConfigError("spread_m must be at least min_separation_m")
+        if not self.min_separation_m <= self.spread_m < math.inf:
+            raise ConfigError(f"--spread {self.spread_m}: expected a radius of at least the "
+                              f"sails' separation, {self.min_separation_m:g} m")
         if self.view not in ("all", "front", "both"):
-            raise ConfigError(f"view {self.view!r}: expected all, front or both")
-        if self.range_period_s < 0 or not 0 <= self.hello_s < max(1, self.range_period_s):
-            raise ConfigError(f"range_period_s {self.range_period_s}, hello_s "
-                              f"{self.hello_s}: expected ≥ 0 and 0 ≤ hello_s < the period")
+            raise ConfigError(f"--view {self.view!r}: expected all, front or both")
+        if self.range_period_s < 0:
+            raise ConfigError(f"--range-period {self.range_period_s}: expected 0 (a range "
+                              "every second) or a period of ≥ 1 s")
+        if self.hello_s and not self.range_period_s:
+            raise ConfigError(f"--hello {self.hello_s}: only with --range-period (a hello "
+                              "shorter than the period between them)")
+        if not 0 <= self.hello_s < max(1, self.range_period_s):
+            raise ConfigError(f"--hello {self.hello_s}: expected 0 ≤ --hello < --range-period "
+                              f"({self.range_period_s})")
+        if self.hold and not self.hello_s:
+            raise ConfigError("--hold: only with --range-period and --hello (sails hold "
+                              "still while their hello lasts; without a hello it does nothing)")
+        if self.attitude_in_hello and not self.lambert:
+            raise ConfigError("--attitude-in-hello: only with --lambert (the stated axis "
+                              "corrects the 1/√cos ψ that --lambert puts in the LED ranges; "
+                              "without it there is nothing to correct)")
 
     def agent_config(self, rule: str) -> AgentConfig:
         """The agent's config for ``rule`` with this scenario's spheres.
@@ -399,6 +414,26 @@ def table(results: Sequence[StudyResult]) -> str:
     return "\n".join(lines)
 
 
+def _seeds(text: str) -> list[int]:
+    """``--seeds``: comma-separated integers ≥ 0 (numpy's seeds), at least one."""
+    seeds = []
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        try:
+            seed = int(item)
+        except ValueError:
+            seed = -1
+        if seed < 0:
+            raise ConfigError(f"--seeds {text!r}: {item!r} is not a seed; expected "
+                              "comma-separated integers ≥ 0, e.g. 1,2,3")
+        seeds.append(seed)
+    if not seeds:
+        raise ConfigError(f"--seeds {text!r}: expected comma-separated integers ≥ 0, "
+                          "e.g. 1,2,3")
+    return seeds
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m hil.grouping_study``: both rules, several seeds, one table."""
     p = argparse.ArgumentParser(prog="python -m hil.grouping_study",
@@ -407,7 +442,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rule", default="closest,knn",
                    help="comma-separated: closest, knn, knnK (knn with K neighbours)")
     p.add_argument("--hours", type=float, default=StudyConfig.hours)
-    p.add_argument("--seeds", default="1,2,3", help="comma-separated integers")
+    p.add_argument("--seeds", default="1,2,3", help="comma-separated integers ≥ 0")
     p.add_argument("--k", type=int, default=StudyConfig.k_neighbours, dest="k_neighbours",
                    help="neighbours for the knn rule")
     p.add_argument("--spread", type=float, default=StudyConfig.spread_m, dest="spread_m",
@@ -420,12 +455,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--lambert", action="store_true",
                    help="LED ranges long by 1/√cos ψ off the emitter's axis (the bench's)")
     p.add_argument("--attitude-in-hello", action="store_true",
-                   help="with --lambert: receivers correct cos ψ from the sender's attitude")
+                   help="with --lambert (refused without): receivers correct cos ψ from "
+                        "the sender's attitude")
     p.add_argument("--hello", type=int, default=0, dest="hello_s",
                    help="with --range-period: a hello lasts this many s (the bench: 28); "
                         "its axis is the one at its start")
     p.add_argument("--hold", action="store_true",
-                   help="sails do not turn while their hello lasts (the bench's agents)")
+                   help="with --hello: sails do not turn while their hello lasts (the "
+                        "bench's agents)")
     p.add_argument("--disc", action="store_true",
                    help="release in the orbit plane (the bench scenario's), not a sphere")
     p.add_argument("--explore", choices=("tack", "scan"), default=None,
@@ -434,15 +471,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         rules = [r.strip() for r in args.rule.split(",") if r.strip()]
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+        if not rules:
+            raise ConfigError(f"--rule {args.rule!r}: expected comma-separated rules: "
+                              "closest, knn, knnK")
+        seeds = _seeds(args.seeds)
         cfg = replace(StudyConfig(), sails=args.sails, hours=args.hours,
                       k_neighbours=args.k_neighbours, spread_m=args.spread_m,
                       view=args.view, range_period_s=args.range_period_s,
                       lambert=args.lambert, attitude_in_hello=args.attitude_in_hello,
                       hello_s=args.hello_s, hold=args.hold, disc=args.disc,
                       agent={} if args.explore is None else {"explore": args.explore})
+        try:
+            AgentConfig(k_neighbours=cfg.k_neighbours)
+        except FlightSoftwareError as exc:
+            raise ConfigError(f"--k {cfg.k_neighbours}: {exc}") from None
         for r in rules:
-            cfg.agent_config(r)
+            try:
+                cfg.agent_config(r)
+            except FlightSoftwareError as exc:
+                raise ConfigError(f"--rule {r}: {exc}") from None
     except (ValueError, ConfigError, FlightSoftwareError) as exc:
         print(f"grouping_study: {exc}", file=sys.stderr)
         return 2

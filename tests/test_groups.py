@@ -171,3 +171,47 @@ def test_study_bench_limits_view_hello_period_and_lambertian_ranges() -> None:
                 heard[c.ident] = heard.get(c.ident, 0) + 1
         world.sim.step(1)
     assert heard and max(heard.values()) <= 6  # once per 10 s per receiver at most
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--seeds", "1,a"], "--seeds '1,a': 'a' is not a seed; expected comma-separated "
+                         "integers ≥ 0, e.g. 1,2,3"),
+    (["--seeds", "-1"], "--seeds '-1': '-1' is not a seed; expected comma-separated"),
+    (["--seeds", ","], "--seeds ',': expected comma-separated integers ≥ 0"),
+    (["--rule", ","], "--rule ',': expected comma-separated rules: closest, knn, knnK"),
+    (["--rule", "knn,nearest"], "--rule nearest: agent rule 'nearest'; expected one of"),
+    (["--k", "0"], "--k 0: k_neighbours 0; expected 1 … 32"),
+    (["--hours", "inf"], "--hours inf: expected a positive duration"),
+    (["--spread", "nan"], "--spread nan: expected a radius of at least the sails' "
+                          "separation, 300 m"),
+    (["--range-period", "-1"], "--range-period -1: expected 0 (a range every second)"),
+    (["--hello", "28"], "--hello 28: only with --range-period"),
+    (["--range-period", "60", "--hello", "60"], "--hello 60: expected 0 ≤ --hello < "
+                                                "--range-period (60)"),
+    (["--range-period", "60", "--hold"], "--hold: only with --range-period and --hello"),
+    (["--attitude-in-hello"], "--attitude-in-hello: only with --lambert"),
+], ids=["seed word", "seed negative", "no seeds", "no rules", "rule", "k", "hours",
+        "spread", "range period", "hello alone", "hello too long", "hold alone",
+        "attitude without lambert"])
+def test_grouping_study_refuses_a_bad_option_naming_it(
+        capsys: pytest.CaptureFixture[str], args: list[str], message: str) -> None:
+    from hil.grouping_study import main
+
+    assert main(args) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.startswith(f"grouping_study: {message}")
+    assert len(err.splitlines()) == 1
+
+
+def test_grouping_study_takes_attitude_in_hello_with_lambert(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from hil.grouping_study import main
+
+    assert main(["--sails", "2", "--hours", "0.01", "--seeds", "4", "--rule", "knn",
+                 "--lambert", "--attitude-in-hello", "--range-period", "10", "--hello",
+                 "4", "--hold", "--json"]) == 0
+    cfg = json.loads(capsys.readouterr().out)["config"]
+    assert (cfg["lambert"], cfg["attitude_in_hello"], cfg["hold"], cfg["hello_s"]) == (
+        True, True, True, 4)
