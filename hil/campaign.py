@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import sys
 import time
 from collections import Counter
@@ -39,6 +40,10 @@ from hil.launcher import Run
 from hil.scenario import Scenario, load, validate
 
 NS = 1_000_000_000
+# The time after a fault the flight software may need to show it has recovered: its
+# slowest flag, TIME_SKEW, clears once ten beacons agree again and the 3-s hold has passed
+# (flightsw.health). Recovery is judged at the run's end.
+RECOVERY_ROOM_S = 13.0
 
 
 @dataclass
@@ -152,11 +157,43 @@ def _analyse(run_dir: Path, sail: str, start_s: float, frame_ns: int, duration_s
             "missed_deadlines": int(summary.get("missed_deadlines") or 0)}
 
 
+def check_timing(start_s: float, fault_s: float, duration_s: float) -> None:
+    """Refuse a fault window that a run cannot have: each run lasts ``duration_s``, the fault
+    is on from ``start_s`` for ``fault_s`` and must end before the run does, so that the
+    run's end can tell whether the sail recovered.
+
+    :raises ConfigError: naming the ``hil campaign`` option that is wrong.
+    """
+    for opt, v in (("--start-s", start_s), ("--fault-s", fault_s),
+                   ("--duration-s", duration_s)):
+        if not math.isfinite(v):
+            raise ConfigError(f"{opt} {v}: expected a number of seconds of sim time")
+    if duration_s <= 0:
+        raise ConfigError(f"--duration-s {duration_s:g}: expected the length of each run, "
+                          "> 0 s")
+    if start_s < 0:
+        raise ConfigError(f"--start-s {start_s:g}: expected the fault's start, ≥ 0 s of sim "
+                          "time")
+    if fault_s <= 0:
+        raise ConfigError(f"--fault-s {fault_s:g}: expected the fault's length, > 0 s")
+    if start_s + fault_s >= duration_s:
+        raise ConfigError(
+            f"--start-s {start_s:g} + --fault-s {fault_s:g} = {start_s + fault_s:g} s: the "
+            f"fault must end before the run does (--duration-s {duration_s:g}), with time "
+            "after it to see the sail recover; give a longer --duration-s or an earlier or "
+            "shorter fault")
+
+
 def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
                  overrides: list[str] | None = None, start_s: float = 15.0,
                  fault_s: float = 10.0, duration_s: float = 40.0,
                  progress: IO[str] | None = None) -> list[Row]:
-    """Run the campaign; write ``campaign.csv`` and ``campaign.md`` in ``out``."""
+    """Run the campaign; write ``campaign.csv`` and ``campaign.md`` in ``out``.
+
+    :raises ConfigError: for timings no run can have (naming ``--start-s``, ``--fault-s``,
+        ``--duration-s``) or an unknown fault, before any run starts.
+    """
+    check_timing(start_s, fault_s, duration_s)
     log = progress if progress is not None else sys.stderr
     base = load(scenario, [*(overrides or []), f"run.duration_s={duration_s}"])
     sail = base.sails[0]
@@ -203,6 +240,10 @@ def run_campaign(scenario: str | Path, out: Path, *, faults: str = "all",
         det = f"detected after {r.detection_s:.3f} s ({how})" if r.detected \
             else "not detected"
         rec = {True: "recovered", False: "NOT recovered", None: ""}[r.recovered]
+        room = duration_s - start_s - fault_s
+        if r.recovered is False and room < RECOVERY_ROOM_S:
+            rec += (f" by the run's end, {room:g} s after the fault (some faults take "
+                    f"{RECOVERY_ROOM_S:g} s to clear: a longer --duration-s may see it)")
         log.write(f"[{i:2d}/{len(entries)}] {e.name:<18} {r.outcome:<8} {det}; "
                   f"{rec + '; ' if rec else ''}"
                   f"frames lost {r.frames_lost} (added {r.frames_added}), "

@@ -116,3 +116,41 @@ def test_tolerated_faults_are_told_in_fsw_health_without_a_mode_change(
         # sensor's next heartbeat, one more second)
         assert 0.0 < float(r["detection_s"]) <= 3.0, r
         assert r["recovered"] == "True" and r["ticks_lost"] == "0", r
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--start-s", "50"], "--start-s 50 + --fault-s 10 = 60 s: the fault must end before the "
+                          "run does (--duration-s 40)"),
+    (["--start-s", "15", "--fault-s", "25"], "--start-s 15 + --fault-s 25 = 40 s: the fault "
+                                             "must end before the run does"),
+    (["--fault-s", "-1"], "--fault-s -1: expected the fault's length, > 0 s"),
+    (["--fault-s", "0"], "--fault-s 0: expected the fault's length, > 0 s"),
+    (["--start-s", "-1"], "--start-s -1: expected the fault's start, ≥ 0 s of sim time"),
+    (["--duration-s", "0"], "--duration-s 0: expected the length of each run, > 0 s"),
+    (["--duration-s", "nan"], "--duration-s nan: expected a number of seconds of sim time"),
+], ids=["starts after the end", "ends at the end", "negative length", "no length",
+        "negative start", "no duration", "nan"])
+def test_campaign_refuses_impossible_timings_before_any_run(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str],
+        message: str) -> None:
+    out = tmp_path / "camp"
+    assert hil_main(["campaign", "scenarios/single-sail.toml", "--faults", "dead",
+                     "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"hil campaign: error: {message}") and len(err.splitlines()) == 1
+    assert not out.exists()  # not even the reference run was started
+
+
+def test_a_fault_not_recovered_for_want_of_time_says_so(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # TIME_SKEW clears 12 s after the drift stops (ten beacons, then the 3-s hold): a run
+    # that ends 2 s after the fault cannot see it, and the line says so.
+    out = tmp_path / "camp"
+    assert hil_main(["campaign", "scenarios/single-sail.toml", "--faults", "clock_drift",
+                     "--out", str(out), "--set", "sail.0.theta_deg=-20", "--start-s", "12",
+                     "--fault-s", "6", "--duration-s", "20"]) == 0
+    err = capsys.readouterr().err
+    assert ("NOT recovered by the run's end, 2 s after the fault (some faults take 13 s to "
+            "clear: a longer --duration-s may see it)") in err
+    (row,) = csv.DictReader((out / "campaign.csv").open())
+    assert (row["detected"], row["recovered"]) == ("True", "False")
