@@ -40,7 +40,10 @@ The sensor's ±60° field is all the agent sees, unless the sensor has a back he
 its bearings turned into the body frame.
 
 :func:`main` is the thin process around it: ``python -m flightsw --config FILE`` (or flags),
-opening its bus with ``can.Bus(interface=…, channel=…, **kwargs)``.
+opening its bus with ``can.Bus(interface=…, channel=…, **kwargs)``. It exits 0 once stopped
+(SIGTERM, SIGINT); 2 for a bad configuration or option (an interface python-can does not
+have, a channel the bench's arbiter does not serve); 1 when the bus cannot be opened on this
+machine (no SocketCAN in the kernel, no such device, no arbiter): one line on stderr each.
 """
 
 from __future__ import annotations
@@ -812,6 +815,30 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    with can.Bus(**config.bus) as bus:
+    bus = open_bus(config.bus)
+    if isinstance(bus, int):
+        return bus
+    with bus:
         run(config, bus, stop)
     return 0
+
+
+def open_bus(bus_cfg: dict[str, Any]) -> can.BusABC | int:
+    """The bus of ``bus_cfg`` (python-can's arguments), or the exit status after one line on
+    stderr saying why it cannot be opened: 2 for an interface python-can does not have here
+    or a setting the interface refuses (a ValueError: a bench bus's unknown channel), 1 for
+    anything else the driver or the OS says (no SocketCAN in the kernel, no such device, no
+    arbiter at the endpoint): a condition of the machine, not of the options."""
+    where = f"interface {bus_cfg.get('interface')}, channel {bus_cfg.get('channel')}"
+    try:
+        return can.Bus(**bus_cfg)
+    except can.CanInterfaceNotImplementedError as exc:
+        print(f"flightsw: cannot open the CAN bus ({where}): {exc}; expected an interface "
+              "python-can has here, e.g. socketcan or virtual", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"flightsw: cannot open the CAN bus ({where}): {exc}", file=sys.stderr)
+        return 2
+    except (OSError, can.CanError) as exc:
+        print(f"flightsw: cannot open the CAN bus ({where}): {exc}", file=sys.stderr)
+        return 1

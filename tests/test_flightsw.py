@@ -6,7 +6,10 @@ implementation of the ICD is checked against the other side's.
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -752,3 +755,47 @@ def test_a_flash_sixteen_records_after_the_last_one_is_not_a_repeat() -> None:
     assert set(statuses) == {RxStatus.OK} and codec.e2e_errors == 0
     again = codec.decode(flash)  # the very same flash once more is a repeat
     assert again.status is RxStatus.REPEAT
+
+
+# -- the process: a bus that cannot be opened ------------------------------------------------
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _fsw(*args: str) -> subprocess.CompletedProcess[str]:
+    # subprocess.run kills and reaps the child if it outlives the timeout (a bus that opened)
+    return subprocess.run([sys.executable, "-m", "flightsw", "--dbc", str(dbc_path()), *args],
+                          capture_output=True, text=True, cwd=REPO, timeout=60, check=False)
+
+
+def test_a_socketcan_bus_that_cannot_be_opened_is_one_line_and_status_1() -> None:
+    # Without SocketCAN in the kernel (EAFNOSUPPORT), or with it and no such device (ENODEV):
+    # a condition of the machine, status 1, as the launcher takes any failed process.
+    done = _fsw("--interface", "socketcan", "--channel", "nosuchcan9")
+    assert done.returncode == 1, done.stderr
+    (line,) = done.stderr.splitlines()
+    assert line.startswith("flightsw: cannot open the CAN bus (interface socketcan, channel "
+                           "nosuchcan9): [Errno ")
+    assert done.stdout == ""
+
+
+def test_an_interface_python_can_does_not_have_is_a_usage_error() -> None:
+    done = _fsw("--interface", "nosuchdriver", "--channel", "x")
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.splitlines() == [
+        "flightsw: cannot open the CAN bus (interface nosuchdriver, channel x): Unknown "
+        "interface type \"nosuchdriver\"; expected an interface python-can has here, e.g. "
+        "socketcan or virtual"]
+
+
+def test_a_bench_bus_the_arbiter_does_not_serve_is_a_usage_error(
+        arbiter_factory: Any, tmp_path: Path) -> None:
+    arb = arbiter_factory(["sail0"])
+    cfg = tmp_path / "fsw.json"
+    cfg.write_text(json.dumps({"bus": {"interface": "hil", "channel": "sail9",
+                                       "endpoint": arb.endpoint, "run": arb.run}}))
+    done = _fsw("--config", str(cfg))
+    assert done.returncode == 2, done.stderr
+    (line,) = done.stderr.splitlines()
+    assert line.startswith("flightsw: cannot open the CAN bus (interface hil, channel sail9): ")
+    assert "sail9" in line.split("): ", 1)[1]
