@@ -1098,6 +1098,16 @@ def mcap_from_run(run_dir: str | Path, out: str | Path | None = None, *,
         raise RecordingError(f"{d} is not a run folder (no scenario.toml); give the folder "
                              "`hil run` wrote")
     path = Path(out) if out is not None else d / OFFLINE_FILE
+    if path.is_dir():
+        raise RecordingError(f"{path} is a folder; give the path of the MCAP file to write "
+                             f"(e.g. {path / OFFLINE_FILE})")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        why = ("a file is in the way" if isinstance(exc, FileExistsError | NotADirectoryError)
+               else exc.strerror or str(exc))
+        raise RecordingError(f"cannot write the recording {path}: its folder "
+                             f"{path.parent} cannot be made ({why})") from None
     tmp = path.with_name(f".{path.name}.part")
     f = _McapFile(tmp, DEFAULT_CHUNK_SIZE, name=path)
     try:
@@ -1105,7 +1115,11 @@ def mcap_from_run(run_dir: str | Path, out: str | Path | None = None, *,
             _convert_run(d, f, dbc, progress, notes)
         finally:
             f.close()
-        tmp.replace(path)
+        try:
+            tmp.replace(path)
+        except OSError as exc:
+            raise RecordingError(f"cannot write the recording {path}: "
+                                 f"{exc.strerror or exc}") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -417,3 +417,17 @@ def test_offline_conversion_of_the_run_folder(recorded_run: Path, tmp_path: Path
     for topic, schema in _json_schemas(path).items():
         for _, _, m in iter_messages(path, [topic]):
             assert _schema_problems(m, schema, topic) == []
+
+
+def test_the_out_file_gets_its_folder_and_a_folder_is_refused(tmp_path: Path) -> None:
+    run = _run_folder(tmp_path / "run")
+    out = tmp_path / "not" / "yet" / "x.mcap"
+    assert mcap_from_run(run, out) == out and read_counts(out)["/truth"] == 5
+    with pytest.raises(RecordingError, match=r"run is a folder; give the path of the MCAP "
+                                             r"file to write \(e.g. .*run/offline.mcap\)"):
+        mcap_from_run(run, run)
+    with pytest.raises(RecordingError, match=r"its folder .*telemetry.csv cannot be made \(a "
+                                             r"file is in the way\)"):
+        mcap_from_run(run, run / "telemetry.csv" / "x.mcap")
+    assert sorted(p.name for p in run.iterdir()) == ["events.jsonl", "scenario.toml",
+                                                     "telemetry.csv"]
