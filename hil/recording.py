@@ -71,6 +71,7 @@ sequentially to its last whole chunk, and ``mcap recover`` rebuilds its index.
 from __future__ import annotations
 
 import base64
+import contextlib
 import csv
 import dataclasses
 import functools
@@ -1126,6 +1127,16 @@ def mcap_from_run(run_dir: str | Path, out: str | Path | None = None, *,
     return path
 
 
+@contextlib.contextmanager
+def _text_of(path: Path) -> Iterator[None]:
+    """Bytes in ``path`` that are not UTF-8 text: a RecordingError naming the file."""
+    try:
+        yield
+    except UnicodeDecodeError as exc:
+        raise RecordingError(f"{path}: not text (byte {exc.object[exc.start:exc.start + 1]!r} "
+                             f"at offset {exc.start}: {exc.reason})") from None
+
+
 def _convert_run(d: Path, f: _McapFile, dbc: str | Path | None,
                  progress: Callable[[str], None] | None, notes: list[str] | None) -> None:
     """The body of :func:`mcap_from_run`: every file of run folder ``d`` into ``f``."""
@@ -1135,7 +1146,7 @@ def _convert_run(d: Path, f: _McapFile, dbc: str | Path | None,
     for log in sorted((d / "can").glob("*.log")):
         if progress:
             progress(f"can/{log.name}")
-        with log.open() as fh:
+        with _text_of(log), log.open() as fh:
             for lineno, line in enumerate(fh, 1):
                 try:
                     parsed = parse_candump_line(line)
@@ -1156,13 +1167,16 @@ def _convert_run(d: Path, f: _McapFile, dbc: str | Path | None,
     tele = d / "telemetry.csv"
     if tele.is_file():
         schema = _dataclass_schema(Truth)
-        for t_ns, obj in _truth_from_csv(tele, notes):
-            f.json("/truth", "ants.Truth", schema, t_ns, _finite(obj), 0)
-            end_ns = max(end_ns, t_ns)
+        with _text_of(tele):
+            for t_ns, obj in _truth_from_csv(tele, notes):
+                f.json("/truth", "ants.Truth", schema, t_ns, _finite(obj), 0)
+                end_ns = max(end_ns, t_ns)
     events = d / "events.jsonl"
     if events.is_file():
         started = False
-        for ev in _events_from_jsonl(events, notes):
+        with _text_of(events):
+            evs = list(_events_from_jsonl(events, notes))
+        for ev in evs:
             started = started or ev.get("event") == "run_start"
             t = ev.get("sim_time_ns")
             t_ns = t if isinstance(t, int) else (end_ns if started else 0)

@@ -431,3 +431,14 @@ def test_the_out_file_gets_its_folder_and_a_folder_is_refused(tmp_path: Path) ->
         mcap_from_run(run, run / "telemetry.csv" / "x.mcap")
     assert sorted(p.name for p in run.iterdir()) == ["events.jsonl", "scenario.toml",
                                                      "telemetry.csv"]
+
+
+@pytest.mark.parametrize("name", ["telemetry.csv", "events.jsonl", "can/sail0.log"])
+def test_a_file_that_is_not_text_is_named(tmp_path: Path, name: str) -> None:
+    run = _run_folder(tmp_path / "run")
+    (run / "can").mkdir()
+    with (run / name).open("ab") as f:
+        f.write(b"\xff\xfe\n")
+    with pytest.raises(RecordingError, match=rf"{name}: not text \(byte b'\\xff' at offset "):
+        mcap_from_run(run)
+    assert not (run / "offline.mcap").exists()
