@@ -27,10 +27,11 @@ The bench's limits can be switched on one by one, to see which one costs the gro
 ``--view front`` (sails seen only inside the sun sensor's ±60° field about +e3; ``both``:
 a flash receiver on each face), ``--range-period 60 --hello 28`` (a range per hello,
 each 28 s long), ``--lambert`` (LED ranges long by 1/√cos ψ, the emitter's LED seen ψ
-off its axis), ``--attitude-in-hello`` (the hello states the emitter's axis, quantised
-to 0.8°, as at the hello's start; the agent corrects), ``--hold`` (no turning while the
-hello lasts), ``--disc`` (released in the orbit plane, as the bench's schema places
-sails) and ``--explore scan``. Printed per
+off its axis), ``--attitude-in-hello`` (with ``--lambert``: the hello states the
+emitter's axis, quantised to 0.8°, as at the hello's start; the agent corrects),
+``--hold`` (with ``--hello``: no turning while the hello lasts), ``--disc`` (released in
+the orbit plane, as the bench's schema places sails) and ``--explore scan``; a switch
+that would do nothing without its partner is refused. Printed per
 rule, over the seeds: the largest group's share at the end, the number of groups,
 collisions (sail–sail and sail–ball events), time to aggregate (≥ 95 % in one group), the
 largest group's RMS radius and the mean nearest-neighbour distance. Progress goes to
