@@ -955,7 +955,10 @@ def parse_candump_line(line: str) -> tuple[int, str, Any] | None:
     if not text:
         return None
     try:
-        stamp, channel, frame = text.split()
+        words = text.split()
+        if len(words) != 3:
+            raise ValueError(f"{len(words)} words; expected 3: (timestamp) channel frame")
+        stamp, channel, frame = words
         if not (stamp.startswith("(") and stamp.endswith(")")):
             raise ValueError("no (timestamp)")
         sec, _, frac = stamp[1:-1].partition(".")
