@@ -1051,11 +1051,13 @@ def _truth_from_csv(path: Path, notes: list[str] | None = None
             yield t_cur, {"sim_time_ns": t_cur, "bodies": bodies}
 
 
-def _events_from_jsonl(path: Path, notes: list[str] | None = None
-                       ) -> Iterator[dict[str, Any]]:
+def events_from_jsonl(path: Path, notes: list[str] | None = None, *,
+                      need: str | None = None) -> Iterator[dict[str, Any]]:
     """The event objects of ``events.jsonl``, in order; a half-written last line (a run
-    stopped mid-write) is left out, with a note in ``notes``.
+    stopped mid-write) is left out, with a note in ``notes``. ``hil mcap`` and ``hil
+    report`` both read it so.
 
+    :param need: a field every object must have (``hil report``: ``"event"``).
     :raises RecordingError: naming the file and the line that is not a JSON event object.
     """
     text = path.read_text()
@@ -1074,6 +1076,9 @@ def _events_from_jsonl(path: Path, notes: list[str] | None = None
             raise RecordingError(f"{path}: line {n} is not JSON ({exc.msg})") from None
         if not isinstance(ev, dict):
             raise RecordingError(f"{path}: line {n} is not a JSON object")
+        if need is not None and need not in ev:
+            raise RecordingError(f"{path}: line {n} is not an event object with an {need!r} "
+                                 "field")
         yield ev
 
 
@@ -1178,7 +1183,7 @@ def _convert_run(d: Path, f: _McapFile, dbc: str | Path | None,
     if events.is_file():
         started = False
         with _text_of(events):
-            evs = list(_events_from_jsonl(events, notes))
+            evs = list(events_from_jsonl(events, notes))
         for ev in evs:
             started = started or ev.get("event") == "run_start"
             t = ev.get("sim_time_ns")

@@ -221,23 +221,13 @@ def _load_events(path: Path, notes: list[str]) -> list[dict[str, Any]]:
     if not path.exists():
         notes.append(f"{path.name} is missing: no process events shown")
         return []
-    out = []
-    text = _read_text(path)
-    lines = text.splitlines()
-    for n, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as exc:
-            if _cut_short(text, n, lines):
-                notes.append(f"{path.name}: the last line ({n}) is incomplete and was ignored")
-                continue
-            raise ReportError(f"{path}: line {n} is not JSON ({exc.msg})") from None
-        if not isinstance(rec, dict) or "event" not in rec:
-            raise ReportError(f"{path}: line {n} is not an event object with an 'event' field")
-        out.append(rec)
-    return out
+    from hil.recording import RecordingError, events_from_jsonl
+
+    _read_text(path)  # a folder, unreadable, not text: named as for the other files
+    try:
+        return list(events_from_jsonl(path, notes, need="event"))
+    except RecordingError as exc:
+        raise ReportError(str(exc)) from None
 
 
 def parse_candump_line(line: str) -> CanFrame:
