@@ -1159,6 +1159,11 @@ def _convert_run(d: Path, f: _McapFile, dbc: str | Path | None,
                 try:
                     parsed = parse_candump_line(line)
                 except RecordingError as exc:
+                    if not line.endswith("\n"):  # the last line, cut short by a stopped run
+                        if notes is not None:
+                            notes.append(f"can/{log.name}: the last line ({lineno}) is "
+                                         "incomplete and was ignored")
+                        break
                     raise RecordingError(f"{log}:{lineno}: {exc}") from None
                 if parsed is None:
                     continue

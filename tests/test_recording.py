@@ -312,10 +312,13 @@ def test_the_half_written_last_lines_of_a_stopped_run_are_left_out_with_a_note(
     run = _run_folder(tmp_path / "run", tail="5000000000,sail0,0.5,0.")
     with (run / "events.jsonl").open("a") as f:
         f.write('{"event": "proc')
+    (run / "can").mkdir()
+    (run / "can" / "sail0.log").write_text("(1.000000) sail0 123#DEADBEEF\n(1.5000")
     notes: list[str] = []
     path = mcap_from_run(run, notes=notes)
-    assert read_counts(path) == {"/truth": 5, "/events": 1}
-    assert notes == ["telemetry.csv: the last line (7) is incomplete and was ignored",
+    assert read_counts(path) == {"/truth": 5, "/events": 1, "/can/sail0": 1}
+    assert notes == ["can/sail0.log: the last line (2) is incomplete and was ignored",
+                     "telemetry.csv: the last line (7) is incomplete and was ignored",
                      "events.jsonl: the last line (2) is incomplete and was ignored"]
     truth = [m for _, _, m in iter_messages(path, ["/truth"])]
     assert truth[4]["bodies"][0]["pos_m"] == [0.5, 0.5, 0.5]
