@@ -26,6 +26,7 @@ import time
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -280,14 +281,11 @@ end_s = 13
 """
 
 
-def test_a_stopped_device_holds_up_only_the_answers_the_world_waits_for(
-        tmp_path: Path) -> None:
-    """SIGSTOP on the sun sensor (4 … 8 s): the bench tells its bus's arbiter, which goes
-    on without the stopped node's answers and past its last promise, so no frame waits out
-    the world's deadline. SIGSTOP on the actuator (11 … 13 s): the world waits for its
-    turnings, which cannot come, so those frames miss their deadline; each miss is an
-    event at its frame's sim time, and the world's log says what it waited for."""
-    (tmp_path / "s.toml").write_text(PAUSES)
+def _run_to_the_end(tmp_path: Path, text: str
+                    ) -> tuple[Path, dict[str, Any], list[dict[str, Any]]]:
+    """Run scenario ``text`` to its end (status 0), every process reaped whatever
+    happens; its run folder, summary and events."""
+    (tmp_path / "s.toml").write_text(text)
     out = tmp_path / "run"
     b = Bench(Run(load(tmp_path / "s.toml"), out))
     try:
@@ -295,8 +293,19 @@ def test_a_stopped_device_holds_up_only_the_answers_the_world_waits_for(
     finally:
         b.stop()
         b.run.stop_all()
-    s = json.loads((out / "summary.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    return out, summary, events
+
+
+def test_a_stopped_device_holds_up_only_the_answers_the_world_waits_for(
+        tmp_path: Path) -> None:
+    """SIGSTOP on the sun sensor (4 … 8 s): the bench tells its bus's arbiter, which goes
+    on without the stopped node's answers and past its last promise, so no frame waits out
+    the world's deadline. SIGSTOP on the actuator (11 … 13 s): the world waits for its
+    turnings, which cannot come, so those frames miss their deadline; each miss is an
+    event at its frame's sim time, and the world's log says what it waited for."""
+    out, s, events = _run_to_the_end(tmp_path, PAUSES)
     assert [e["name"] for e in events if e["event"] == "process_paused"] == [
         "sail0-sunsensor", "sail0-actuator"]
     missed = [e for e in events if e["event"] == "deadline_missed"]
@@ -324,19 +333,10 @@ process = "actuator"
 start_s = 8
 end_s = 11
 """
-    (tmp_path / "s.toml").write_text(text)
-    out = tmp_path / "run"
-    b = Bench(Run(load(tmp_path / "s.toml"), out))
-    try:
-        assert b.wait_done() == 0
-    finally:
-        b.stop()
-        b.run.stop_all()
-    s = json.loads((out / "summary.json").read_text())
+    out, s, events = _run_to_the_end(tmp_path, text)
     bus = s["buses"]["sail0"]
     assert bus["tokens_lapsed"] >= 1, "the pause did not outlast zenoh's lease"
     assert bus["nodes"]["actuator"]["rejected"] == {}
-    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     missed = [e["sim_time_ns"] for e in events if e["event"] == "deadline_missed"]
     assert missed and all(8 * NS <= t <= 11 * NS for t in missed), missed
     rows = [r for r in csv.DictReader((out / "telemetry.csv").open()) if r["body"] == "sail0"]
